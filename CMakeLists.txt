@@ -1,0 +1,37 @@
+cmake_minimum_required(VERSION 3.16)
+project(mut3r VERSION 0.1.0 LANGUAGES C CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+option(MUT3R_OPENMP "Use OpenMP threads in the kernels" ON)
+option(MUT3R_BUILD_TESTS "Build the doctest suite" ON)
+option(MUT3R_BUILD_BENCH "Build the benchmarks" ON)
+
+# Debian ships stb and doctest as headers under /usr/include/<name>/.
+find_path(STB_INCLUDE_DIR stb_image.h PATH_SUFFIXES stb REQUIRED)
+
+if(MUT3R_OPENMP)
+  find_package(OpenMP REQUIRED COMPONENTS CXX)
+endif()
+
+# Warnings for our own targets only.
+function(mut3r_warnings target)
+  target_compile_options(${target} PRIVATE -Wall -Wextra -Wno-unused-parameter)
+endfunction()
+
+add_subdirectory(kernels)
+add_subdirectory(lib)
+add_subdirectory(apps)
+if(MUT3R_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()
+if(MUT3R_BUILD_BENCH)
+  add_subdirectory(bench)
+endif()

@@ -1,0 +1,123 @@
+// mut3r kernels: every piece of heavy math the engine does, behind one entry point each.
+//
+// Layout conventions:
+//  - token matrices are row-major [rows, cols] with a leading dimension (ld, in elements);
+//  - weight matrices are row-major [out, in] (PyTorch nn.Linear), so y = x * W^T + b;
+//  - feature maps are [C, H, W].
+// Every entry point has a plain scalar reference (`*_generic.cpp`); ISA versions sit behind
+// the same entry point and are chosen at run time. Threads: OpenMP inside the kernels;
+// results are deterministic for a fixed thread count.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+
+namespace mut3r {
+namespace kernels {
+
+// --- weights ------------------------------------------------------------------------------
+
+enum class WeightType : uint32_t { f32 = 0, f16 = 1, q8_0 = 8 };  // values = GGML type ids
+
+// A read-only weight matrix [rows, cols] = [out, in], row-major, rows contiguous.
+struct Matrix {
+  WeightType type = WeightType::f32;
+  const void* data = nullptr;
+  int64_t rows = 0;
+  int64_t cols = 0;
+};
+
+// --- matmul -------------------------------------------------------------------------------
+
+enum class Epilogue : int {
+  none = 0,      // y = x W^T + b
+  gelu = 1,      // y = GELU(x W^T + b)
+  residual = 2,  // y = y + (x W^T + b): y holds the residual on entry
+};
+
+// y[M, W.rows] = x[M, W.cols] * W^T (+ bias) with the epilogue. bias may be null.
+// x and y must not overlap (except that y is read for Epilogue::residual).
+void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
+            float* y, int64_t ldy, Epilogue ep = Epilogue::none);
+
+// --- attention ----------------------------------------------------------------------------
+
+// Multi-head attention out = softmax(q k^T * scale) v per head, fused: no [n_q, n_k] matrix
+// is stored. Head h of q/k/v/out occupies columns [h*head_dim, (h+1)*head_dim).
+// The gating options (all optional, null = off) are those of MUT3R:
+//  key_bias[k]      additive logit bias per key;
+//  pair_g           pairwise gate: logit(q,k) += pair_beta * ln(max(pair_eps, 1-(1-g[q]) g[k]))
+//                   with g indexed like the queries and keys (self-attention only);
+//  row_scale[q]     probabilities of query q multiplied by row_scale[q] before weighting v;
+//  key_prob_sum[k]  += sum over heads and queries of the (final) probabilities of key k.
+struct AttentionArgs {
+  int n_q = 0, n_k = 0, n_heads = 0, head_dim = 0;
+  const float* q = nullptr; int64_t ldq = 0;
+  const float* k = nullptr; int64_t ldk = 0;
+  const float* v = nullptr; int64_t ldv = 0;
+  float* out = nullptr; int64_t ldo = 0;
+  float scale = 1.0f;
+
+  const float* key_bias = nullptr;
+  const float* pair_g = nullptr;
+  float pair_beta = 1.0f;
+  float pair_eps = 1e-6f;
+  const float* row_scale = nullptr;
+  float* key_prob_sum = nullptr;
+
+  // Caller-provided scratch of attention_scratch_floats(...) floats.
+  float* scratch = nullptr;
+};
+size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int n_threads);
+void attention(const AttentionArgs& a);
+
+// --- normalisation and activations --------------------------------------------------------
+
+// y = LN(x) * w + b over rows of C, eps as given. With mod_scale/mod_shift (both non-null),
+// y = (LN(x) * w + b) * (1 + mod_scale) + mod_shift (CUT3R's ModLN). In place allowed.
+void layernorm(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+               const float* b, float eps, float* y, int64_t ldy,
+               const float* mod_scale = nullptr, const float* mod_shift = nullptr);
+
+void gelu(float* x, int64_t n);           // exact erf form, in place
+void silu(const float* x, float* y, int64_t n);
+
+// RoPE2D (CUT3R cuRoPE semantics) in place on `rows` token vectors of n_heads * head_dim,
+// positions pos[2*r] = y, pos[2*r+1] = x (may be negative). First half of each head rotates
+// with y, second with x; pairs (j, j+head_dim/4); theta_j = base^(-j/(head_dim/4)) * f0.
+// With fp16_round, values are rounded to fp16 before and after (CroCo encoder quirk).
+void rope2d(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim, const int32_t* pos,
+            float base, float f0, bool fp16_round);
+
+// --- convolutions (feature maps [C, H, W]) ------------------------------------------------
+
+// 2-D convolution, square kernel k, stride s, zero padding p. Weight [Cout, Cin*k*k] (PyTorch
+// [Cout, Cin, k, k] flattened). Optional: relu_input applies ReLU to the input on the fly;
+// residual (same shape as out) is added at the end. bias may be null.
+struct Conv2dArgs {
+  const float* in = nullptr; int c_in = 0, h_in = 0, w_in = 0;
+  Matrix weight; const float* bias = nullptr;
+  int k = 1, stride = 1, pad = 0;
+  float* out = nullptr; int c_out = 0, h_out = 0, w_out = 0;
+  bool relu_input = false;
+  bool relu_output = false;
+  const float* residual = nullptr;
+};
+void conv2d(const Conv2dArgs& a);
+
+// Transposed convolution with kernel == stride, no padding (non-overlapping outputs).
+// Weight stored PyTorch-style [Cin, Cout, k, k]. out is [Cout, h*k, w*k].
+void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float* weight,
+                           const float* bias, int c_out, int k, float* out);
+
+// Bilinear x2 upsampling, align_corners=True, [C, h, w] -> [C, 2h, 2w].
+void upsample2x_bilinear_ac(const float* in, int C, int h, int w, float* out);
+
+// --- misc ---------------------------------------------------------------------------------
+
+float fp16_round(float x);   // float -> IEEE half (round to nearest even) -> float
+int max_threads();           // threads the kernels use
+void set_threads(int n);     // 0 = OpenMP default
+
+}  // namespace kernels
+}  // namespace mut3r

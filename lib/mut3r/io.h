@@ -1,0 +1,36 @@
+// File formats the CLI writes (and tests read): numpy .npy, binary PLY, 8/16-bit PNG, TUM
+// trajectories. No allocation-sensitive code lives here: these run outside step().
+#pragma once
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "mut3r/status.h"
+
+namespace mut3r {
+
+// --- .npy (float32, C order, little-endian) ---
+struct NpyArray {
+  std::vector<int64_t> shape;
+  std::vector<float> data;
+};
+Status npy_read(const std::string& path, NpyArray* out, std::string* err = nullptr);
+Status npy_write(const std::string& path, const float* data, const std::vector<int64_t>& shape,
+                 std::string* err = nullptr);
+
+// --- binary little-endian PLY: x y z float, red green blue uchar ---
+Status ply_write(const std::string& path, const float* xyz, const uint8_t* rgb, size_t n_points,
+                 std::string* err = nullptr);
+
+// --- PNG (uncompressed-deflate encoder of our own; 16-bit grey and 8-bit RGB) ---
+Status png_write_gray16(const std::string& path, const uint16_t* pixels, int width, int height,
+                        std::string* err = nullptr);
+Status png_write_rgb8(const std::string& path, const uint8_t* rgb, int width, int height,
+                      std::string* err = nullptr);
+
+// --- camera trajectory, TUM format: "t tx ty tz qx qy qz qw" per line ---
+// pose7 is CUT3R's [tx ty tz qw qx qy qz].
+std::string tum_line(double t, const float pose7[7]);
+
+}  // namespace mut3r

@@ -1,0 +1,87 @@
+// ModelConfig: every dimension of a CUT3R model, in one place.
+//
+// A config is derived from a checkpoint's tensor shapes plus the constructor
+// string (head counts cannot be read off shapes), written into GGUF metadata
+// under "cut3r.", and read back from there by the engine. Nothing in the
+// engine hard-codes the released sizes.
+#pragma once
+
+#include <cstdint>
+#include <functional>
+#include <string>
+#include <vector>
+
+namespace mut3r {
+
+enum class HeadType : int { linear = 0, dpt = 1 };
+
+struct ModelConfig {
+  int patch_size = 16;
+
+  int enc_dim = 0;    // Ce
+  int enc_depth = 0;
+  int enc_heads = 0;
+
+  int dec_dim = 0;    // Cd
+  int dec_depth = 0;  // D
+  int dec_heads = 0;  // image-stream decoder heads
+  int state_heads = 0;  // state-stream decoder heads (CUT3R default 16)
+
+  int state_size = 0;       // S
+  int state_pos_width = 0;  // floor(sqrt(S)), +1 if odd
+
+  int mem_size = 0;   // M (local_mem_size)
+  int mem_dim = 0;    // 2 * Cd
+  int mem_heads = 0;  // pose retriever heads
+  int mem_depth = 0;  // read blocks = write blocks
+
+  int mlp_ratio = 4;
+  float rope_base = 100.0f;
+  float rope_f0 = 1.0f;
+  float ln_eps = 1e-6f;
+
+  HeadType head_type = HeadType::linear;
+  int final_transform_blocks = 0;  // ConditionModulationBlocks before the world branch
+  int final_transform_heads = 0;
+  int pose_mlp_hidden = 0;         // pose_head.mlp.fc1 rows
+
+  // Linear head: MLP hidden width of proj / cross_proj / rgb_proj.
+  int linear_hidden = 0;
+
+  // DPT head widths (read from shapes; the released model uses 256 / 128 / 96,192,384,768).
+  int dpt_feature_dim = 0;
+  int dpt_last_dim = 0;
+  int dpt_layer_dims[4] = {0, 0, 0, 0};
+
+  int train_size = 0;  // img_size in the constructor: the default preprocessing long side
+
+  std::string constructor;  // as stored in the checkpoint's args.model
+
+  int dec_head_dim() const { return dec_dim / dec_heads; }
+  int state_head_dim() const { return dec_dim / state_heads; }
+  int enc_head_dim() const { return enc_dim / enc_heads; }
+};
+
+// One expected tensor of the image-only streaming model.
+struct TensorSpec {
+  std::string name;             // GGUF name (see gguf_name_from_torch)
+  std::vector<int64_t> shape;   // PyTorch order, outermost first
+};
+
+// The complete list of tensors the engine needs, with their shapes, for a config.
+// Used by the converter (to validate a checkpoint) and by the loader (to validate a GGUF).
+std::vector<TensorSpec> expected_tensors(const ModelConfig& cfg);
+
+// Checkpoint name -> GGUF name ("downstream_head." becomes "head." to respect GGUF's 64-byte
+// names). Returns "" for tensors image-only inference never uses (ray-map encoder, masked
+// tokens, aliased DPT weights, refinenet4.resConfUnit1).
+std::string gguf_name_from_torch(const std::string& torch_name);
+
+// Derives a config from a shape lookup (torch names, torch order; returns false if absent)
+// and the constructor string. On failure returns false and sets *err naming the tensor or
+// constructor argument at fault.
+using ShapeLookup = std::function<bool(const std::string& torch_name, std::vector<int64_t>* shape)>;
+bool derive_config(const ShapeLookup& shapes, const std::string& constructor, ModelConfig* cfg,
+                   std::string* err);
+
+}  // namespace mut3r

@@ -1,0 +1,108 @@
+// mut3r: CUT3R streaming 3-D reconstruction with MUT3R motion gating. C++ API.
+//
+//   mut3r::Model model;                       // immutable weights (mmap'd GGUF)
+//   model.load("cut3r.gguf", &err);
+//   mut3r::StreamOptions opt; opt.width = 512; opt.height = 384;
+//   mut3r::Stream stream;
+//   stream.create(model, opt, &err);          // plans the arena: the only allocation
+//   mut3r::FrameOutputs out;
+//   stream.step(image_chw, &out);             // no heap allocation per frame
+//
+// All functions return a Status; on failure *err (if given) says why. No exceptions.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <string>
+
+#include "mut3r/model_config.h"
+#include "mut3r/status.h"
+
+namespace mut3r {
+
+class GgufFile;
+struct ModelWeights;
+
+class Model {
+ public:
+  Model();
+  ~Model();
+  Model(const Model&) = delete;
+  Model& operator=(const Model&) = delete;
+
+  // Maps a GGUF file read-only and validates every tensor.
+  Status load(const std::string& path, std::string* err = nullptr);
+  // Uses a caller-owned GGUF blob in place (for weights embedded in the binary).
+  Status load_memory(const void* data, size_t size, std::string* err = nullptr);
+
+  bool loaded() const;
+  const ModelConfig& config() const;
+  size_t weight_bytes() const;
+  const ModelWeights& weights() const;  // engine internal
+
+ private:
+  Status finish_load(std::string* err);
+  std::unique_ptr<GgufFile> file_;
+  std::unique_ptr<ModelWeights> weights_;
+  ModelConfig cfg_;
+};
+
+// Intermediate tensors reported to a tap (tests, debugging). `name` is e.g. "enc_out",
+// "dec_img_layer" (index = layer), "state_new"; data is valid during the call only.
+using TapFn = void (*)(void* user, const char* name, int index, const float* data, size_t n);
+
+struct StreamOptions {
+  int width = 0;    // fixed input size in pixels, multiples of the patch size
+  int height = 0;
+  int threads = 0;  // 0: OpenMP default
+  // Optional caller-owned arena (aligned to 64 bytes); if null, the stream allocates one at
+  // create(). Use Stream::plan_arena_bytes to size it.
+  void* arena = nullptr;
+  size_t arena_size = 0;
+  TapFn tap = nullptr;
+  void* tap_user = nullptr;
+};
+
+// One frame's outputs: views into the stream's arena, valid until the next step()/reset().
+struct FrameOutputs {
+  int width = 0, height = 0;             // H x W pixels
+  int grid_w = 0, grid_h = 0;            // patch grid
+  const float* pts3d_in_self_view = nullptr;   // [H, W, 3]
+  const float* conf_self = nullptr;            // [H, W]
+  const float* pts3d_in_other_view = nullptr;  // [H, W, 3]
+  const float* conf = nullptr;                 // [H, W]
+  const float* rgb = nullptr;                  // [H, W, 3], in [-1, 1]
+  float camera_pose[7] = {};                   // tx ty tz qw qx qy qz (camera-to-world)
+  float camera_c2w[16] = {};                   // row-major 4x4
+  const float* motion = nullptr;               // [grid_h, grid_w] MUT3R score g (0 if ungated)
+  int frame_index = 0;
+};
+
+class Stream {
+ public:
+  Stream();
+  ~Stream();
+  Stream(const Stream&) = delete;
+  Stream& operator=(const Stream&) = delete;
+
+  // Arena bytes a stream with these options needs (no allocation beyond planning).
+  static Status plan_arena_bytes(const Model& model, const StreamOptions& opt, size_t* bytes,
+                                 std::string* err = nullptr);
+
+  Status create(const Model& model, const StreamOptions& opt, std::string* err = nullptr);
+  // image: normalised [3, H, W] float in [-1, 1] (see preprocess_image()).
+  Status step(const float* image_chw, FrameOutputs* out, std::string* err = nullptr);
+  // Restart the sequence: the next step() is frame 0 again.
+  void reset();
+
+  size_t arena_bytes() const;
+  int frames_done() const;
+
+  struct Impl;
+
+ private:
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace mut3r

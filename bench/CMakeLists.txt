@@ -1,2 +1,2 @@
 add_executable(bench_kernels bench_kernels.cpp)
-target_link_libraries(bench_kernels PRIVATE mut3r)
+target_link_libraries(bench_kernels PRIVATE mut3r_kernels)

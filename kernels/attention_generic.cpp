@@ -1,1 +1,89 @@
-// placeholder
+// attention(): fused multi-head softmax attention with MUT3R's gating options. Scalar
+// reference: one query row at a time, its scores in a per-thread row buffer (never an
+// [n_q, n_k] matrix).
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+
+#include "kernels.h"
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+namespace mut3r {
+namespace kernels {
+
+size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int n_threads) {
+  (void)n_q; (void)n_heads; (void)head_dim;
+  // Per thread: one score row and one running per-key probability sum.
+  return size_t(std::max(n_threads, 1)) * size_t(n_k) * 2;
+}
+
+void attention(const AttentionArgs& a) {
+  const int T = max_threads();
+  const int nk = a.n_k, hd = a.head_dim;
+  float* rows = a.scratch;
+  float* psums = a.scratch + size_t(T) * nk;
+  if (a.key_prob_sum) std::memset(psums, 0, sizeof(float) * size_t(T) * nk);
+  // beta == 1: the pairwise gate is a factor on the exponentials (no log per element).
+  const bool pair_mul = a.pair_g && a.pair_beta == 1.0f;
+
+#pragma omp parallel num_threads(T)
+  {
+#ifdef _OPENMP
+    const int tid = omp_get_thread_num();
+#else
+    const int tid = 0;
+#endif
+    float* s = rows + size_t(tid) * nk;
+    float* ps = psums + size_t(tid) * nk;
+#pragma omp for collapse(2) schedule(static)
+    for (int h = 0; h < a.n_heads; h++) {
+      for (int qi = 0; qi < a.n_q; qi++) {
+        const float* qv = a.q + qi * a.ldq + h * hd;
+        float mx = -INFINITY;
+        for (int k = 0; k < nk; k++) {
+          const float* kv = a.k + k * a.ldk + h * hd;
+          float dot = 0.0f;
+          for (int d = 0; d < hd; d++) dot += qv[d] * kv[d];
+          float l = dot * a.scale;
+          if (a.key_bias) l += a.key_bias[k];
+          if (a.pair_g && !pair_mul) {
+            const float f = std::max(a.pair_eps, 1.0f - (1.0f - a.pair_g[qi]) * a.pair_g[k]);
+            l += a.pair_beta * std::log(f);
+          }
+          s[k] = l;
+          mx = std::max(mx, l);
+        }
+        float sum = 0.0f;
+        for (int k = 0; k < nk; k++) {
+          float e = std::exp(s[k] - mx);
+          if (pair_mul) e *= std::max(a.pair_eps, 1.0f - (1.0f - a.pair_g[qi]) * a.pair_g[k]);
+          s[k] = e;
+          sum += e;
+        }
+        const float inv = 1.0f / sum;
+        for (int k = 0; k < nk; k++) s[k] *= inv;
+        if (a.key_prob_sum)
+          for (int k = 0; k < nk; k++) ps[k] += s[k];
+        const float rs = a.row_scale ? a.row_scale[qi] : 1.0f;
+        float* o = a.out + qi * a.ldo + h * hd;
+        for (int d = 0; d < hd; d++) o[d] = 0.0f;
+        for (int k = 0; k < nk; k++) {
+          const float p = s[k] * rs;
+          const float* vv = a.v + k * a.ldv + h * hd;
+          for (int d = 0; d < hd; d++) o[d] += p * vv[d];
+        }
+      }
+    }
+  }
+  if (a.key_prob_sum) {
+    // Fixed reduction order: deterministic for a fixed thread count.
+    for (int t = 0; t < T; t++)
+      for (int k = 0; k < nk; k++) a.key_prob_sum[k] += psums[size_t(t) * nk + k];
+  }
+}
+
+}  // namespace kernels
+}  // namespace mut3r

@@ -1,1 +1,113 @@
-// placeholder
+// conv2d(), conv_transpose_k_eq_s(), upsample2x_bilinear_ac(): scalar references on [C, H, W].
+#include <algorithm>
+#include <cmath>
+
+#include "kernels.h"
+#include "kernels_internal.h"
+
+namespace mut3r {
+namespace kernels {
+
+void conv2d(const Conv2dArgs& a) {
+  const int k = a.k, KK = k * k;
+  const int64_t HWo = int64_t(a.h_out) * a.w_out;
+  const int64_t row_len = int64_t(a.c_in) * KK;
+#pragma omp parallel for schedule(static) num_threads(max_threads())
+  for (int co = 0; co < a.c_out; co++) {
+    // f32 weights are read in place; f16 / q8_0 are converted per tap.
+    const float* wr = a.weight.type == WeightType::f32
+                          ? static_cast<const float*>(a.weight.data) + int64_t(co) * row_len
+                          : nullptr;
+    float* out = a.out + int64_t(co) * HWo;
+    const float b = a.bias ? a.bias[co] : 0.0f;
+    for (int64_t i = 0; i < HWo; i++) out[i] = 0.0f;
+    for (int ci = 0; ci < a.c_in; ci++) {
+      const float* in = a.in + int64_t(ci) * a.h_in * a.w_in;
+      for (int ky = 0; ky < k; ky++) {
+        for (int kx = 0; kx < k; kx++) {
+          float w;
+          if (wr) {
+            w = wr[ci * KK + ky * k + kx];
+          } else {
+            const int64_t idx = int64_t(co) * row_len + ci * KK + ky * k + kx;
+            if (a.weight.type == WeightType::f16)
+              w = fp16_bits_to_fp32(static_cast<const uint16_t*>(a.weight.data)[idx]);
+            else {
+              const BlockQ8_0* blk = static_cast<const BlockQ8_0*>(a.weight.data) + idx / kQ8Block;
+              w = fp16_bits_to_fp32(blk->d) * float(blk->qs[idx % kQ8Block]);
+            }
+          }
+          for (int y = 0; y < a.h_out; y++) {
+            const int iy = y * a.stride - a.pad + ky;
+            if (iy < 0 || iy >= a.h_in) continue;
+            const float* inr = in + int64_t(iy) * a.w_in;
+            float* outr = out + int64_t(y) * a.w_out;
+            for (int x = 0; x < a.w_out; x++) {
+              const int ix = x * a.stride - a.pad + kx;
+              if (ix < 0 || ix >= a.w_in) continue;
+              float v = inr[ix];
+              if (a.relu_input) v = std::max(v, 0.0f);
+              outr[x] += w * v;
+            }
+          }
+        }
+      }
+    }
+    for (int64_t i = 0; i < HWo; i++) {
+      float v = out[i] + b;
+      if (a.relu_output) v = std::max(v, 0.0f);
+      if (a.residual) v += a.residual[int64_t(co) * HWo + i];
+      out[i] = v;
+    }
+  }
+}
+
+void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float* weight,
+                           const float* bias, int c_out, int k, float* out) {
+  const int Ho = h * k, Wo = w * k;
+#pragma omp parallel for schedule(static) num_threads(max_threads())
+  for (int co = 0; co < c_out; co++) {
+    float* o = out + int64_t(co) * Ho * Wo;
+    for (int y = 0; y < h; y++) {
+      for (int x = 0; x < w; x++) {
+        for (int i = 0; i < k; i++) {
+          for (int j = 0; j < k; j++) {
+            float acc = 0.0f;
+            for (int ci = 0; ci < c_in; ci++)
+              acc += in[(int64_t(ci) * h + y) * w + x] * weight[((int64_t(ci) * c_out + co) * k + i) * k + j];
+            o[int64_t(y * k + i) * Wo + x * k + j] = acc + (bias ? bias[co] : 0.0f);
+          }
+        }
+      }
+    }
+  }
+}
+
+void upsample2x_bilinear_ac(const float* in, int C, int h, int w, float* out) {
+  const int Ho = 2 * h, Wo = 2 * w;
+  const float sy = Ho > 1 ? float(h - 1) / float(Ho - 1) : 0.0f;
+  const float sx = Wo > 1 ? float(w - 1) / float(Wo - 1) : 0.0f;
+#pragma omp parallel for schedule(static) num_threads(max_threads())
+  for (int c = 0; c < C; c++) {
+    const float* ip = in + int64_t(c) * h * w;
+    float* op = out + int64_t(c) * Ho * Wo;
+    for (int oy = 0; oy < Ho; oy++) {
+      const float fy = sy * float(oy);
+      const int y0 = std::min(int(fy), h - 1);
+      const int y1 = std::min(y0 + 1, h - 1);
+      const float ly1 = fy - float(y0), ly0 = 1.0f - ly1;
+      for (int ox = 0; ox < Wo; ox++) {
+        const float fx = sx * float(ox);
+        const int x0 = std::min(int(fx), w - 1);
+        const int x1 = std::min(x0 + 1, w - 1);
+        const float lx1 = fx - float(x0), lx0 = 1.0f - lx1;
+        op[int64_t(oy) * Wo + ox] =
+            ly0 * (lx0 * ip[int64_t(y0) * w + x0] + lx1 * ip[int64_t(y0) * w + x1]) +
+            ly1 * (lx0 * ip[int64_t(y1) * w + x0] + lx1 * ip[int64_t(y1) * w + x1]);
+      }
+    }
+  }
+}
+
+}  // namespace kernels
+}  // namespace mut3r

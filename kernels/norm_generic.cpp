@@ -1,1 +1,45 @@
-// placeholder
+// layernorm(), gelu(), silu(): scalar references.
+#include <cmath>
+
+#include "kernels.h"
+
+namespace mut3r {
+namespace kernels {
+
+void layernorm(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+               const float* b, float eps, float* y, int64_t ldy, const float* mod_scale,
+               const float* mod_shift) {
+#pragma omp parallel for schedule(static) num_threads(max_threads())
+  for (int64_t r = 0; r < rows; r++) {
+    const float* xr = x + r * ldx;
+    float* yr = y + r * ldy;
+    double mean = 0.0;
+    for (int64_t c = 0; c < C; c++) mean += xr[c];
+    mean /= double(C);
+    double var = 0.0;
+    for (int64_t c = 0; c < C; c++) {
+      const double d = xr[c] - mean;
+      var += d * d;
+    }
+    var /= double(C);
+    const float m = float(mean);
+    const float rstd = float(1.0 / std::sqrt(var + double(eps)));
+    for (int64_t c = 0; c < C; c++) {
+      float v = (xr[c] - m) * rstd * w[c] + b[c];
+      if (mod_scale) v = v * (1.0f + mod_scale[c]) + mod_shift[c];
+      yr[c] = v;
+    }
+  }
+}
+
+void gelu(float* x, int64_t n) {
+#pragma omp parallel for schedule(static) num_threads(max_threads())
+  for (int64_t i = 0; i < n; i++) x[i] = 0.5f * x[i] * (1.0f + std::erf(x[i] * 0.70710678118654752440f));
+}
+
+void silu(const float* x, float* y, int64_t n) {
+  for (int64_t i = 0; i < n; i++) y[i] = x[i] / (1.0f + std::exp(-x[i]));
+}
+
+}  // namespace kernels
+}  // namespace mut3r

@@ -1,1 +1,620 @@
-// placeholder
+// CUT3R's inference path, frame by frame: patch embedding, encoder, two-stream decoder, pose
+// retriever, heads (linear or DPT) and post-processing. Shapes follow ModelConfig; every
+// buffer comes from the arena; all math goes through kernels/.
+#include "model.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+
+#include "kernels.h"
+
+namespace mut3r {
+
+namespace k = kernels;
+
+namespace {
+
+// ---------------------------------------------------------------------------------------------
+// Thin op wrappers: skip all work in plan mode.
+
+void linear(Ctx& c, const float* x, int64_t M, int64_t ldx, const LinearW& W, float* y,
+            int64_t ldy, k::Epilogue ep = k::Epilogue::none) {
+  if (c.plan()) return;
+  k::linear(x, M, ldx, W.w, W.b, y, ldy, ep);
+}
+
+void layernorm(Ctx& c, const float* x, int64_t rows, int64_t C, const NormW& n, float* y,
+               const float* mod_scale = nullptr, const float* mod_shift = nullptr) {
+  if (c.plan()) return;
+  k::layernorm(x, rows, C, C, n.w, n.b, c.cfg.ln_eps, y, C, mod_scale, mod_shift);
+}
+
+void copy(Ctx& c, float* dst, const float* src, size_t n) {
+  if (c.plan()) return;
+  std::memcpy(dst, src, n * sizeof(float));
+}
+
+// ---------------------------------------------------------------------------------------------
+// Attention blocks. Token matrices are [n, C] row-major.
+
+struct Rope {
+  const int32_t* q_pos = nullptr;  // null: no RoPE
+  const int32_t* k_pos = nullptr;
+  bool fp16 = false;               // CroCo encoder: q, k rounded to fp16 around RoPE
+};
+
+void attention(Ctx& c, int n_q, int n_k, int heads, int hd, const float* q, int64_t ldq,
+               const float* kk, int64_t ldk, const float* v, int64_t ldv, float* out, int64_t ldo,
+               const AttnGate& g) {
+  float* scratch = c.alloc(k::attention_scratch_floats(n_q, n_k, heads, hd, k::max_threads()));
+  if (c.plan()) return;
+  k::AttentionArgs a;
+  a.n_q = n_q; a.n_k = n_k; a.n_heads = heads; a.head_dim = hd;
+  a.q = q; a.ldq = ldq; a.k = kk; a.ldk = ldk; a.v = v; a.ldv = ldv; a.out = out; a.ldo = ldo;
+  a.scale = 1.0f / std::sqrt(float(hd));
+  a.key_bias = g.key_bias;
+  a.pair_g = g.pair_g;
+  a.pair_beta = g.beta;
+  a.row_scale = g.row_scale;
+  a.key_prob_sum = g.key_prob_sum;
+  a.scratch = scratch;
+  k::attention(a);
+}
+
+void rope(Ctx& c, float* x, int64_t n, int64_t ld, int heads, int hd, const int32_t* pos, bool fp16) {
+  if (c.plan() || !pos) return;
+  k::rope2d(x, n, ld, heads, hd, pos, c.cfg.rope_base, c.cfg.rope_f0, fp16);
+}
+
+// x += proj(Attn(qkv(xn))) over n tokens.
+void self_attention_forward(Ctx& c, float* x, const float* xn, int n, const AttnW& W, int heads,
+                            const int32_t* pos, bool fp16, const AttnGate& g, const char* tag) {
+  ArenaScope scope(c.arena);
+  const int C = int(W.proj.out());
+  const int hd = C / heads;
+  float* qkv = c.alloc(size_t(n) * 3 * C);
+  float* o = c.alloc(size_t(n) * C);
+  linear(c, xn, n, C, W.qkv, qkv, 3 * C);
+  rope(c, qkv, n, 3 * C, heads, hd, pos, fp16);      // q
+  rope(c, qkv + C, n, 3 * C, heads, hd, pos, fp16);  // k
+  if (tag) c.report(tag, 0, qkv, size_t(n) * 3 * C);
+  attention(c, n, n, heads, hd, qkv, 3 * C, qkv + C, 3 * C, qkv + 2 * C, 3 * C, o, C, g);
+  linear(c, o, n, C, W.proj, x, C, k::Epilogue::residual);
+}
+
+// x += proj(Attn(q(xn), k(yn), v(yn))).
+void cross_attention_forward(Ctx& c, float* x, const float* xn, int nx, const float* yn, int ny,
+                             const CrossAttnW& W, int heads, const Rope& r, const AttnGate& g,
+                             const char* tag_q, const char* tag_k) {
+  ArenaScope scope(c.arena);
+  const int C = int(W.proj.out());
+  const int hd = C / heads;
+  float* q = c.alloc(size_t(nx) * C);
+  float* kk = c.alloc(size_t(ny) * C);
+  float* v = c.alloc(size_t(ny) * C);
+  float* o = c.alloc(size_t(nx) * C);
+  linear(c, xn, nx, C, W.q, q, C);
+  linear(c, yn, ny, C, W.k, kk, C);
+  linear(c, yn, ny, C, W.v, v, C);
+  rope(c, q, nx, C, heads, hd, r.q_pos, false);
+  rope(c, kk, ny, C, heads, hd, r.k_pos, false);
+  if (tag_q) c.report(tag_q, 0, q, size_t(nx) * C);
+  if (tag_k) c.report(tag_k, 0, kk, size_t(ny) * C);
+  attention(c, nx, ny, heads, hd, q, C, kk, C, v, C, o, C, g);
+  linear(c, o, nx, C, W.proj, x, C, k::Epilogue::residual);
+}
+
+// x += fc2(GELU(fc1(xn))).
+void mlp_forward(Ctx& c, float* x, const float* xn, int n, const MlpW& W) {
+  ArenaScope scope(c.arena);
+  const int64_t C = W.fc1.in(), Hd = W.fc1.out();
+  float* h = c.alloc(size_t(n) * Hd);
+  linear(c, xn, n, C, W.fc1, h, Hd, k::Epilogue::gelu);
+  linear(c, h, n, Hd, W.fc2, x, W.fc2.out(), k::Epilogue::residual);
+}
+
+// Pre-norm ViT block (encoder).
+void encoder_block_forward(Ctx& c, float* x, int n, const EncBlockW& W, int heads,
+                           const int32_t* pos, const char* tag) {
+  ArenaScope scope(c.arena);
+  const int C = int(W.attn.proj.out());
+  float* xn = c.alloc(size_t(n) * C);
+  layernorm(c, x, n, C, W.norm1, xn);
+  self_attention_forward(c, x, xn, n, W.attn, heads, pos, /*fp16=*/true, AttnGate(), tag);
+  layernorm(c, x, n, C, W.norm2, xn);
+  mlp_forward(c, x, xn, n, W.mlp);
+}
+
+struct DecTags {
+  const char* self = nullptr;
+  const char* cross_q = nullptr;
+  const char* cross_k = nullptr;
+};
+
+// CUT3R DecoderBlock: x (nx tokens) is updated, y (ny tokens) is only read. Each block
+// normalises y with its own norm_y; K and V both come from that normalised y.
+void decoder_block_forward(Ctx& c, float* x, int nx, const float* y, int ny, const DecBlockW& W,
+                           int heads, const int32_t* xpos, const int32_t* ypos,
+                           const AttnGate& self_gate, const AttnGate& cross_gate,
+                           const DecTags& tags) {
+  ArenaScope scope(c.arena);
+  const int C = int(W.attn.proj.out());
+  float* xn = c.alloc(size_t(nx) * C);
+  float* yn = c.alloc(size_t(ny) * C);
+  layernorm(c, x, nx, C, W.norm1, xn);
+  self_attention_forward(c, x, xn, nx, W.attn, heads, xpos, false, self_gate, tags.self);
+  layernorm(c, y, ny, C, W.norm_y, yn);
+  layernorm(c, x, nx, C, W.norm2, xn);
+  Rope r;
+  r.q_pos = xpos;
+  r.k_pos = ypos;
+  cross_attention_forward(c, x, xn, nx, yn, ny, W.cross, heads, r, cross_gate, tags.cross_q,
+                          tags.cross_k);
+  layernorm(c, x, nx, C, W.norm3, xn);
+  mlp_forward(c, x, xn, nx, W.mlp);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Encoder
+
+// enc_out[N, Ce] = enc_norm(blocks(patch_embed(img))).
+void encoder_forward(Ctx& c, const StreamState& s, const float* img, float* enc_out) {
+  ArenaScope scope(c.arena);
+  const int p = c.cfg.patch_size, Ce = c.cfg.enc_dim, N = c.N;
+  const int P = 3 * p * p;
+  float* patches = c.alloc(size_t(N) * P);
+  float* x = c.alloc(size_t(N) * Ce);
+  if (!c.plan()) {
+    // Patch (py, px) as a row: [c][ky][kx], matching the conv weight [Ce, 3, p, p].
+    for (int n = 0; n < N; n++) {
+      const int py = n / c.gw, px = n % c.gw;
+      float* row = patches + size_t(n) * P;
+      for (int ch = 0; ch < 3; ch++)
+        for (int ky = 0; ky < p; ky++)
+          std::memcpy(row + (ch * p + ky) * p,
+                      img + (size_t(ch) * c.H + py * p + ky) * c.W + px * p, p * sizeof(float));
+    }
+  }
+  linear(c, patches, N, P, c.w.patch_embed, x, Ce);
+  const int32_t* pos = s.img_pos + 2;  // patches only
+  for (int l = 0; l < c.cfg.enc_depth; l++)
+    encoder_block_forward(c, x, N, c.w.enc[size_t(l)], c.cfg.enc_heads, pos,
+                          l == 0 ? "attn_enc0_self_qkv" : nullptr);
+  layernorm(c, x, N, Ce, c.w.enc_norm, enc_out);
+  c.report("enc_out", 0, enc_out, size_t(N) * Ce);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Pose retriever (LocalMemory): no RoPE; one query token of width 2Cd.
+
+// P_t = last Cd channels of read_blocks([proj_q(g) | masked_token], mem).
+void pose_retriever_inquire(Ctx& c, const float* gfeat, const float* mem, float* ptok_in) {
+  ArenaScope scope(c.arena);
+  const int Cd = c.cfg.dec_dim, E = c.cfg.mem_dim, M = c.cfg.mem_size;
+  float* x = c.alloc(E);
+  linear(c, gfeat, 1, c.cfg.enc_dim, c.w.proj_q, x, Cd);
+  copy(c, x + Cd, c.w.mem_masked_token, size_t(Cd));
+  for (const DecBlockW& b : c.w.mem_read)
+    decoder_block_forward(c, x, 1, mem, M, b, c.cfg.mem_heads, nullptr, nullptr, AttnGate(),
+                          AttnGate(), DecTags());
+  copy(c, ptok_in, x + (E - Cd), size_t(Cd));
+}
+
+// mem_out = write_blocks(mem, [proj_q(g) | ptok]).
+void pose_retriever_update(Ctx& c, const float* gfeat, const float* ptok, const float* mem,
+                           float* mem_out) {
+  ArenaScope scope(c.arena);
+  const int Cd = c.cfg.dec_dim, E = c.cfg.mem_dim, M = c.cfg.mem_size;
+  float* f = c.alloc(E);
+  linear(c, gfeat, 1, c.cfg.enc_dim, c.w.proj_q, f, Cd);
+  copy(c, f + Cd, ptok, size_t(Cd));
+  copy(c, mem_out, mem, size_t(M) * E);
+  for (const DecBlockW& b : c.w.mem_write)
+    decoder_block_forward(c, mem_out, M, f, 1, b, c.cfg.mem_heads, nullptr, nullptr, AttnGate(),
+                          AttnGate(), DecTags());
+}
+
+// ---------------------------------------------------------------------------------------------
+// Decoder: image stream F ([pose; N patches]) and state stream S in lock-step.
+
+struct DecoderOut {
+  float* f_out = nullptr;  // [1+N, Cd] dec_norm(F^D)
+  float* s_out = nullptr;  // [S, Cd]   dec_norm_state(S^D)
+  float* hook1 = nullptr;  // [1+N, Cd] F^{D/2}  (raw)
+  float* hook2 = nullptr;  // [1+N, Cd] F^{3D/4} (raw)
+};
+
+int hook_layer(int D, int i) { return i == 1 ? D * 2 / 4 : D * 3 / 4; }
+
+void decoder_forward(Ctx& c, const StreamState& s, const float* state_in, const float* ptok_in,
+                     const float* enc_out, const DecoderOut& out) {
+  ArenaScope scope(c.arena);
+  const ModelConfig& cfg = c.cfg;
+  const int Cd = cfg.dec_dim, S = cfg.state_size, n = c.N + 1, D = cfg.dec_depth;
+  float* F = c.alloc(size_t(n) * Cd);
+  float* Sx = c.alloc(size_t(S) * Cd);
+  float* Snext = c.alloc(size_t(S) * Cd);
+  copy(c, F, ptok_in, size_t(Cd));
+  linear(c, enc_out, c.N, cfg.enc_dim, c.w.decoder_embed, F + Cd, Cd);
+  copy(c, Sx, state_in, size_t(S) * Cd);
+  c.report("dec_in_img", 0, F, size_t(n) * Cd);
+  c.report("dec_in_state", 0, Sx, size_t(S) * Cd);
+  for (int l = 0; l < D; l++) {
+    // Both streams read the previous layer's pair: the state block sees the old F, then the
+    // image block sees the old S (kept in Sx until the swap).
+    DecTags st, it;
+    if (l == 0) {
+      st = DecTags{"attn_state0_self_qkv", "attn_state0_cross_q", "attn_state0_cross_k"};
+      it = DecTags{"attn_dec0_self_qkv", "attn_dec0_cross_q", "attn_dec0_cross_k"};
+    }
+    copy(c, Snext, Sx, size_t(S) * Cd);
+    decoder_block_forward(c, Snext, S, F, n, c.w.dec_state[size_t(l)], cfg.state_heads,
+                          s.state_pos, s.img_pos, AttnGate(), AttnGate(), st);
+    decoder_block_forward(c, F, n, Sx, S, c.w.dec[size_t(l)], cfg.dec_heads, s.img_pos,
+                          s.state_pos, AttnGate(), AttnGate(), it);
+    std::swap(Sx, Snext);
+    c.report("dec_img_layer", l, F, size_t(n) * Cd);
+    c.report("dec_state_layer", l, Sx, size_t(S) * Cd);
+    if (l + 1 == hook_layer(D, 1)) copy(c, out.hook1, F, size_t(n) * Cd);
+    if (l + 1 == hook_layer(D, 2)) copy(c, out.hook2, F, size_t(n) * Cd);
+  }
+  layernorm(c, F, n, Cd, c.w.dec_norm, out.f_out);
+  layernorm(c, Sx, S, Cd, c.w.dec_norm_state, out.s_out);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Heads
+
+// World-frame conditioning: ConditionModulationBlocks on the patch tokens, modulated by ptok.
+void final_transform_forward(Ctx& c, const StreamState& s, const float* tokens, const float* ptok,
+                             float* out) {
+  ArenaScope scope(c.arena);
+  const int Cd = c.cfg.dec_dim, N = c.N;
+  float* act = c.alloc(size_t(Cd));
+  float* ss = c.alloc(size_t(2) * Cd);  // [shift | scale]
+  float* xn = c.alloc(size_t(N) * Cd);
+  if (!c.plan()) k::silu(ptok, act, Cd);
+  copy(c, out, tokens, size_t(N) * Cd);
+  for (const CondBlockW& b : c.w.final_transform) {
+    linear(c, act, 1, Cd, b.norm1.mod, ss, 2 * Cd);
+    layernorm(c, out, N, Cd, b.norm1.norm, xn, ss + Cd, ss);
+    self_attention_forward(c, out, xn, N, b.attn, c.cfg.final_transform_heads, s.img_pos + 2,
+                           false, AttnGate(), nullptr);
+    linear(c, act, 1, Cd, b.norm2.mod, ss, 2 * Cd);
+    layernorm(c, out, N, Cd, b.norm2.norm, xn, ss + Cd, ss);
+    mlp_forward(c, out, xn, N, b.mlp);
+  }
+  c.report("head_cross_tokens", 0, out, size_t(N) * Cd);
+}
+
+// Activations of CUT3R's heads (depth 'exp', conf 'exp' from 1).
+inline void pts_act(const float* r, bool pos_z, float* o) {
+  float x = r[0], y = r[1], z = r[2];
+  if (pos_z) {
+    const float sg = z > 0 ? 1.0f : (z < 0 ? -1.0f : 0.0f);
+    x *= sg; y *= sg; z *= sg;
+  }
+  const float d = std::sqrt(x * x + y * y + z * z);
+  const float inv = 1.0f / std::max(d, 1e-8f);
+  const float e = std::expm1(d);
+  o[0] = x * inv * e;
+  o[1] = y * inv * e;
+  o[2] = z * inv * e;
+}
+inline float conf_act(float r) { return 1.0f + std::exp(r); }
+inline float rgb_act(float r) {
+  const float sg = 1.0f / (1.0f + std::exp(-r));
+  return (sg * (1.0f - 2e-6f) + 1e-6f - 0.5f) * 2.0f;
+}
+
+enum class MapKind { pts_conf, rgb };
+
+// Writes a [C, H, W] raw head map (or its accessor) into the [H, W, *] outputs.
+void postprocess_map(Ctx& c, const float* raw_chw, MapKind kind, bool pos_z, float* pts,
+                     float* conf) {
+  if (c.plan()) return;
+  const size_t HW = size_t(c.H) * c.W;
+  for (size_t i = 0; i < HW; i++) {
+    if (kind == MapKind::rgb) {
+      for (int ch = 0; ch < 3; ch++) pts[i * 3 + ch] = rgb_act(raw_chw[ch * HW + i]);
+    } else {
+      const float r[3] = {raw_chw[i], raw_chw[HW + i], raw_chw[2 * HW + i]};
+      pts_act(r, pos_z, pts + i * 3);
+      conf[i] = conf_act(raw_chw[3 * HW + i]);
+    }
+  }
+}
+
+// Linear head: per-token MLP to C*p*p values, pixel-shuffled to [C, H, W].
+void linear_head_forward(Ctx& c, const float* tokens, const MlpW& W, float* raw_chw) {
+  ArenaScope scope(c.arena);
+  const int N = c.N, p = c.cfg.patch_size;
+  const int64_t Hd = W.fc1.out(), O = W.fc2.out();
+  const int C = int(O / (p * p));
+  float* h = c.alloc(size_t(N) * Hd);
+  float* o = c.alloc(size_t(N) * O);
+  linear(c, tokens, N, W.fc1.in(), W.fc1, h, Hd, k::Epilogue::gelu);
+  linear(c, h, N, Hd, W.fc2, o, O);
+  if (c.plan()) return;
+  for (int n = 0; n < N; n++) {
+    const int py = n / c.gw, px = n % c.gw;
+    for (int ch = 0; ch < C; ch++)
+      for (int i = 0; i < p; i++)
+        for (int j = 0; j < p; j++)
+          raw_chw[(size_t(ch) * c.H + py * p + i) * c.W + px * p + j] =
+              o[size_t(n) * O + (ch * p + i) * p + j];
+  }
+}
+
+// --- DPT ---
+
+void conv(Ctx& c, const float* in, int h, int w, const ConvW& W, int stride, float* out,
+          bool relu_in = false, const float* residual = nullptr, bool relu_out = false) {
+  if (c.plan()) return;
+  k::Conv2dArgs a;
+  a.in = in; a.c_in = W.c_in; a.h_in = h; a.w_in = w;
+  a.weight = W.w; a.bias = W.b;
+  a.k = W.k; a.stride = stride; a.pad = W.k / 2;
+  a.out = out; a.c_out = W.c_out;
+  a.h_out = (h + 2 * a.pad - W.k) / stride + 1;
+  a.w_out = (w + 2 * a.pad - W.k) / stride + 1;
+  a.relu_input = relu_in;
+  a.relu_output = relu_out;
+  a.residual = residual;
+  k::conv2d(a);
+}
+
+// [N, C] tokens -> [C, gh, gw].
+void tokens_to_chw(Ctx& c, const float* tokens, int64_t ld, int C, float* out) {
+  if (c.plan()) return;
+  for (int n = 0; n < c.N; n++)
+    for (int ch = 0; ch < C; ch++) out[size_t(ch) * c.N + n] = tokens[n * ld + ch];
+}
+
+// RCU: x + conv2(relu(conv1(relu(x)))).
+void rcu_forward(Ctx& c, const float* x, int h, int w, const RcuW& W, float* out) {
+  ArenaScope scope(c.arena);
+  float* t = c.alloc(size_t(W.conv1.c_out) * h * w);
+  conv(c, x, h, w, W.conv1, 1, t, /*relu_in=*/true);
+  conv(c, t, h, w, W.conv2, 1, out, /*relu_in=*/true, /*residual=*/x);
+}
+
+// Fusion: a (+ RCU1(b)) -> RCU2 -> bilinear x2 (align_corners) -> 1x1 out_conv. out [F, 2h, 2w].
+void fuse_forward(Ctx& c, const float* a, const float* b, int h, int w, const FuseW& W, float* out) {
+  ArenaScope scope(c.arena);
+  const int F = W.out_conv.c_in;
+  const size_t n = size_t(F) * h * w;
+  float* sum = c.alloc(n);
+  float* t = c.alloc(n);
+  float* up = c.alloc(n * 4);
+  if (b) {
+    rcu_forward(c, b, h, w, W.rcu1, t);
+    if (!c.plan())
+      for (size_t i = 0; i < n; i++) sum[i] = a[i] + t[i];
+  } else {
+    copy(c, sum, a, n);
+  }
+  rcu_forward(c, sum, h, w, W.rcu2, t);
+  if (!c.plan()) k::upsample2x_bilinear_ac(t, F, h, w, up);
+  conv(c, up, 2 * h, 2 * w, W.out_conv, 1, out);
+}
+
+void crop_chw(Ctx& c, const float* in, int C, int h, int w, int h2, int w2, float* out) {
+  if (c.plan()) return;
+  for (int ch = 0; ch < C; ch++)
+    for (int y = 0; y < h2; y++)
+      std::memcpy(out + (size_t(ch) * h2 + y) * w2, in + (size_t(ch) * h + y) * w, w2 * sizeof(float));
+}
+
+// One DPT adapter: inputs L0 [N, Ce], L1/L2 [N, Cd] (stride ld12), L3 [N, Cd]; out [C_out, H, W].
+void dpt_forward(Ctx& c, const DptW& W, const float* L0, const float* L1, const float* L2,
+                 int64_t ld12, const float* L3, float* out) {
+  ArenaScope scope(c.arena);
+  const int h = c.gh, w = c.gw, Cd = c.cfg.dec_dim, Ce = c.cfg.enc_dim;
+  const int F = W.layer_rn[0].c_out;
+  const int h2 = (h + 1) / 2, w2 = (w + 1) / 2;
+  float* R[4];
+  int rh[4] = {4 * h, 2 * h, h, h2}, rw[4] = {4 * w, 2 * w, w, w2};
+  for (int i = 0; i < 4; i++) R[i] = c.alloc(size_t(F) * rh[i] * rw[i]);
+  {
+    // act_postprocess then layer_rn, one level at a time.
+    ArenaScope s2(c.arena);
+    float* tok = c.alloc(size_t(std::max(Ce, Cd)) * c.N);
+    const int d0 = W.post0_conv.c_out, d1 = W.post1_conv.c_out, d2 = W.post2_conv.c_out,
+              d3 = W.post3_conv.c_out;
+    float* t0 = c.alloc(size_t(std::max({d0, d1, d2, d3})) * c.N);
+    float* a = c.alloc(size_t(std::max({d0 * 16, d1 * 4, d2, d3})) * c.N);
+    // level 0: 1x1, ConvT x4
+    tokens_to_chw(c, L0, Ce, Ce, tok);
+    conv(c, tok, h, w, W.post0_conv, 1, t0);
+    if (!c.plan()) k::conv_transpose_k_eq_s(t0, d0, h, w, W.post0_up.w, W.post0_up.b, d0, W.post0_up.k, a);
+    conv(c, a, 4 * h, 4 * w, W.layer_rn[0], 1, R[0]);
+    // level 1: 1x1, ConvT x2
+    tokens_to_chw(c, L1, ld12, Cd, tok);
+    conv(c, tok, h, w, W.post1_conv, 1, t0);
+    if (!c.plan()) k::conv_transpose_k_eq_s(t0, d1, h, w, W.post1_up.w, W.post1_up.b, d1, W.post1_up.k, a);
+    conv(c, a, 2 * h, 2 * w, W.layer_rn[1], 1, R[1]);
+    // level 2: 1x1
+    tokens_to_chw(c, L2, ld12, Cd, tok);
+    conv(c, tok, h, w, W.post2_conv, 1, a);
+    conv(c, a, h, w, W.layer_rn[2], 1, R[2]);
+    // level 3: 1x1, 3x3 stride 2
+    tokens_to_chw(c, L3, Cd, Cd, tok);
+    conv(c, tok, h, w, W.post3_conv, 1, t0);
+    conv(c, t0, h, w, W.post3_down, 2, a);
+    conv(c, a, h2, w2, W.layer_rn[3], 1, R[3]);
+  }
+  float* p4full = c.alloc(size_t(F) * 4 * h2 * w2);
+  float* p4 = c.alloc(size_t(F) * h * w);
+  fuse_forward(c, R[3], nullptr, h2, w2, W.refine[3], p4full);
+  crop_chw(c, p4full, F, 2 * h2, 2 * w2, h, w, p4);  // refinenet4 output cropped to level 2
+  float* p3 = c.alloc(size_t(F) * 4 * h * w);
+  fuse_forward(c, p4, R[2], h, w, W.refine[2], p3);
+  float* p2 = c.alloc(size_t(F) * 16 * h * w);
+  fuse_forward(c, p3, R[1], 2 * h, 2 * w, W.refine[1], p2);
+  float* p1 = c.alloc(size_t(F) * 64 * h * w);
+  fuse_forward(c, p2, R[0], 4 * h, 4 * w, W.refine[0], p1);
+  const int F2 = W.head0.c_out, L = W.head2.c_out;
+  float* z = c.alloc(size_t(F2) * 64 * h * w);
+  float* zu = c.alloc(size_t(F2) * c.H * c.W);
+  float* z2 = c.alloc(size_t(L) * c.H * c.W);
+  conv(c, p1, 8 * h, 8 * w, W.head0, 1, z);
+  if (!c.plan()) k::upsample2x_bilinear_ac(z, F2, 8 * h, 8 * w, zu);
+  conv(c, zu, c.H, c.W, W.head2, 1, z2, false, nullptr, /*relu_out=*/true);
+  conv(c, z2, c.H, c.W, W.head4, 1, out);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Pose
+
+void pose_postprocess(const float* r, float* pose, float* c2w) {
+  const float tx = r[0], ty = r[1], tz = r[2];
+  const float d = std::sqrt(tx * tx + ty * ty + tz * tz);
+  const float f = std::expm1(d) / std::max(d, 1e-8f);
+  pose[0] = tx * f;
+  pose[1] = ty * f;
+  pose[2] = tz * f;
+  float qw = r[3], qx = r[4], qy = r[5], qz = r[6];
+  const float qn = std::max(std::sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12f);
+  qw /= qn; qx /= qn; qy /= qn; qz /= qn;
+  if (qw < 0) { qw = -qw; qx = -qx; qy = -qy; qz = -qz; }
+  pose[3] = qw; pose[4] = qx; pose[5] = qy; pose[6] = qz;
+  const float s = 2.0f / (qw * qw + qx * qx + qy * qy + qz * qz);
+  const float R[9] = {1 - s * (qy * qy + qz * qz), s * (qx * qy - qz * qw), s * (qx * qz + qy * qw),
+                      s * (qx * qy + qz * qw), 1 - s * (qx * qx + qz * qz), s * (qy * qz - qx * qw),
+                      s * (qx * qz - qy * qw), s * (qy * qz + qx * qw), 1 - s * (qx * qx + qy * qy)};
+  for (int i = 0; i < 3; i++) {
+    for (int j = 0; j < 3; j++) c2w[i * 4 + j] = R[i * 3 + j];
+    c2w[i * 4 + 3] = pose[i];
+  }
+  c2w[12] = c2w[13] = c2w[14] = 0.0f;
+  c2w[15] = 1.0f;
+}
+
+void pose_head_forward(Ctx& c, const float* ptok, StreamState* s) {
+  ArenaScope scope(c.arena);
+  const MlpW& W = c.w.pose_head;
+  float* h = c.alloc(size_t(W.fc1.out()));
+  float* r = c.alloc(size_t(W.fc2.out()));
+  linear(c, ptok, 1, W.fc1.in(), W.fc1, h, W.fc1.out(), k::Epilogue::gelu);
+  linear(c, h, 1, W.fc1.out(), W.fc2, r, W.fc2.out());
+  c.report("pose_raw", 0, r, 7);
+  if (!c.plan()) pose_postprocess(r, s->pose, s->c2w);
+}
+
+void heads_forward(Ctx& c, StreamState* s, const float* enc_out, const DecoderOut& d) {
+  ArenaScope scope(c.arena);
+  const int Cd = c.cfg.dec_dim, N = c.N;
+  const float* ptok = d.f_out;
+  const float* T = d.f_out + Cd;
+  pose_head_forward(c, ptok, s);
+  float* Tx = c.alloc(size_t(N) * Cd);
+  final_transform_forward(c, *s, T, ptok, Tx);
+  const size_t HW = size_t(c.H) * c.W;
+  float* raw = c.alloc(4 * HW);
+  if (c.cfg.head_type == HeadType::linear) {
+    linear_head_forward(c, T, c.w.lin_self, raw);
+    postprocess_map(c, raw, MapKind::pts_conf, /*pos_z=*/true, s->pts_self, s->conf_self);
+    linear_head_forward(c, Tx, c.w.lin_cross, raw);
+    postprocess_map(c, raw, MapKind::pts_conf, false, s->pts_other, s->conf_other);
+    linear_head_forward(c, T, c.w.lin_rgb, raw);
+    postprocess_map(c, raw, MapKind::rgb, false, s->rgb, nullptr);
+  } else {
+    const float* h1 = d.hook1 + Cd;
+    const float* h2 = d.hook2 + Cd;
+    dpt_forward(c, c.w.dpt_self, enc_out, h1, h2, Cd, T, raw);
+    c.report("dpt_self_raw", 0, raw, 4 * HW);
+    postprocess_map(c, raw, MapKind::pts_conf, false, s->pts_self, s->conf_self);
+    dpt_forward(c, c.w.dpt_cross, enc_out, h1, h2, Cd, Tx, raw);
+    c.report("dpt_cross_raw", 0, raw, 4 * HW);
+    postprocess_map(c, raw, MapKind::pts_conf, false, s->pts_other, s->conf_other);
+    dpt_forward(c, c.w.dpt_rgb, enc_out, h1, h2, Cd, T, raw);
+    c.report("dpt_rgb_raw", 0, raw, 3 * HW);
+    postprocess_map(c, raw, MapKind::rgb, false, s->rgb, nullptr);
+  }
+}
+
+}  // namespace
+
+// ---------------------------------------------------------------------------------------------
+
+void stream_state_init(Ctx& c, StreamState* s) {
+  const ModelConfig& cfg = c.cfg;
+  const size_t HW = size_t(c.H) * c.W;
+  const int S = cfg.state_size, Cd = cfg.dec_dim;
+  s->state = c.alloc(size_t(S) * Cd);
+  s->mem = c.alloc(size_t(cfg.mem_size) * cfg.mem_dim);
+  s->init_state = c.alloc(size_t(S) * Cd);
+  s->img_pos = c.arena.alloc_i32(size_t(c.N + 1) * 2);
+  s->state_pos = c.arena.alloc_i32(size_t(S) * 2);
+  s->pts_self = c.alloc(HW * 3);
+  s->conf_self = c.alloc(HW);
+  s->pts_other = c.alloc(HW * 3);
+  s->conf_other = c.alloc(HW);
+  s->rgb = c.alloc(HW * 3);
+  s->motion = c.alloc(size_t(c.N));
+  linear(c, c.w.register_tokens, S, cfg.enc_dim, c.w.decoder_embed_state, s->init_state, Cd);
+  if (c.plan()) return;
+  s->img_pos[0] = -1;  // pose token
+  s->img_pos[1] = -1;
+  for (int n = 0; n < c.N; n++) {
+    s->img_pos[2 * (n + 1)] = n / c.gw;
+    s->img_pos[2 * (n + 1) + 1] = n % c.gw;
+  }
+  for (int i = 0; i < S; i++) {
+    s->state_pos[2 * i] = i / cfg.state_pos_width;
+    s->state_pos[2 * i + 1] = i % cfg.state_pos_width;
+  }
+  stream_state_reset(c, s);
+}
+
+void stream_state_reset(Ctx& c, StreamState* s) {
+  if (c.plan()) return;
+  const ModelConfig& cfg = c.cfg;
+  std::memcpy(s->state, s->init_state, sizeof(float) * size_t(cfg.state_size) * cfg.dec_dim);
+  std::memcpy(s->mem, c.w.mem_init, sizeof(float) * size_t(cfg.mem_size) * cfg.mem_dim);
+  std::memset(s->motion, 0, sizeof(float) * size_t(c.N));
+}
+
+void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
+  ArenaScope scope(c.arena);
+  const ModelConfig& cfg = c.cfg;
+  const int N = c.N, Ce = cfg.enc_dim, Cd = cfg.dec_dim, S = cfg.state_size;
+  float* enc_out = c.alloc(size_t(N) * Ce);
+  float* gfeat = c.alloc(size_t(Ce));
+  float* ptok_in = c.alloc(size_t(Cd));
+  DecoderOut d;
+  d.f_out = c.alloc(size_t(N + 1) * Cd);
+  d.s_out = c.alloc(size_t(S) * Cd);
+  const bool dpt = cfg.head_type == HeadType::dpt;
+  d.hook1 = dpt ? c.alloc(size_t(N + 1) * Cd) : nullptr;
+  d.hook2 = dpt ? c.alloc(size_t(N + 1) * Cd) : nullptr;
+  float* mem_new = c.alloc(size_t(cfg.mem_size) * cfg.mem_dim);
+
+  encoder_forward(c, *s, image_chw, enc_out);
+  if (!c.plan()) {  // global image feature: mean over patches of the encoder output
+    for (int ch = 0; ch < Ce; ch++) gfeat[ch] = 0.0f;
+    for (int n = 0; n < N; n++)
+      for (int ch = 0; ch < Ce; ch++) gfeat[ch] += enc_out[size_t(n) * Ce + ch];
+    for (int ch = 0; ch < Ce; ch++) gfeat[ch] /= float(N);
+  }
+  if (t == 0)
+    copy(c, ptok_in, c.w.pose_token, size_t(Cd));
+  else
+    pose_retriever_inquire(c, gfeat, s->mem, ptok_in);
+
+  decoder_forward(c, *s, s->state, ptok_in, enc_out, d);
+  if (d.hook1) c.report("head_in_1", 0, d.hook1 + Cd, size_t(N) * Cd);
+  if (d.hook2) c.report("head_in_2", 0, d.hook2 + Cd, size_t(N) * Cd);
+  c.report("head_in_3", 0, d.f_out, size_t(N + 1) * Cd);
+  pose_retriever_update(c, gfeat, d.f_out, s->mem, mem_new);
+  heads_forward(c, s, enc_out, d);
+
+  copy(c, s->state, d.s_out, size_t(S) * Cd);
+  copy(c, s->mem, mem_new, size_t(cfg.mem_size) * cfg.mem_dim);
+  c.report("state_new", 0, s->state, size_t(S) * Cd);
+  c.report("mem_new", 0, s->mem, size_t(cfg.mem_size) * cfg.mem_dim);
+}
+
+}  // namespace mut3r

@@ -1,1 +1,222 @@
-// placeholder
+// Model (weights) and Stream (per-sequence state + arena): the C++ API.
+#include <cstdlib>
+#include <cstring>
+#include <new>
+
+#include "gguf.h"
+#include "kernels.h"
+#include "model.h"
+#include "mut3r/mut3r.h"
+
+namespace mut3r {
+
+namespace {
+Status fail(std::string* err, Status s, const std::string& msg) {
+  if (err) *err = msg;
+  return s;
+}
+}  // namespace
+
+// ---------------------------------------------------------------------------------------------
+// Model
+
+Model::Model() = default;
+Model::~Model() = default;
+
+Status Model::load(const std::string& path, std::string* err) {
+  file_.reset(new (std::nothrow) GgufFile());
+  if (!file_) return fail(err, Status::out_of_memory, "out of memory");
+  Status s = file_->open(path, err);
+  if (s != Status::ok) {
+    file_.reset();
+    return s;
+  }
+  return finish_load(err);
+}
+
+Status Model::load_memory(const void* data, size_t size, std::string* err) {
+  file_.reset(new (std::nothrow) GgufFile());
+  if (!file_) return fail(err, Status::out_of_memory, "out of memory");
+  Status s = file_->open_memory(data, size, err);
+  if (s != Status::ok) {
+    file_.reset();
+    return s;
+  }
+  return finish_load(err);
+}
+
+Status Model::finish_load(std::string* err) {
+  std::string e;
+  Status s = config_from_gguf(*file_, &cfg_, &e);
+  if (s == Status::ok) s = validate_tensors(*file_, cfg_, &e);
+  if (s == Status::ok) {
+    weights_.reset(new (std::nothrow) ModelWeights());
+    if (!weights_) s = Status::out_of_memory, e = "out of memory";
+  }
+  if (s == Status::ok) s = bind_weights(*file_, cfg_, weights_.get(), &e);
+  if (s != Status::ok) {
+    weights_.reset();
+    file_.reset();
+    return fail(err, s, e);
+  }
+  return Status::ok;
+}
+
+bool Model::loaded() const { return weights_ != nullptr; }
+const ModelConfig& Model::config() const { return cfg_; }
+size_t Model::weight_bytes() const { return weights_ ? weights_->bytes : 0; }
+const ModelWeights& Model::weights() const { return *weights_; }
+
+// ---------------------------------------------------------------------------------------------
+// Stream
+
+struct Stream::Impl {
+  const Model* model = nullptr;
+  StreamOptions opt;
+  Arena arena;
+  StreamState state;
+  void* owned = nullptr;  // arena memory we allocated (null if the caller's)
+  uint8_t* base = nullptr;
+  size_t bytes = 0;
+  size_t persistent_mark = 0;
+  int frames = 0;
+  int gh = 0, gw = 0;
+
+  Ctx ctx() {
+    Ctx c{arena, model->config(), model->weights()};
+    c.tap = opt.tap;
+    c.tap_user = opt.tap_user;
+    c.H = opt.height;
+    c.W = opt.width;
+    c.gh = gh;
+    c.gw = gw;
+    c.N = gh * gw;
+    return c;
+  }
+  ~Impl() { std::free(owned); }
+};
+
+Stream::Stream() = default;
+Stream::~Stream() = default;
+
+namespace {
+
+Status check_options(const Model& model, const StreamOptions& opt, std::string* err) {
+  if (!model.loaded()) return fail(err, Status::invalid_argument, "model is not loaded");
+  const int p = model.config().patch_size;
+  if (opt.width <= 0 || opt.height <= 0 || opt.width % p || opt.height % p)
+    return fail(err, Status::invalid_argument,
+                "input size " + std::to_string(opt.width) + "x" + std::to_string(opt.height) +
+                    " must be positive multiples of the patch size " + std::to_string(p));
+  if (opt.width > 8192 || opt.height > 8192)
+    return fail(err, Status::invalid_argument, "input size is larger than 8192 pixels");
+  if (opt.threads < 0) return fail(err, Status::invalid_argument, "threads must be >= 0");
+  return Status::ok;
+}
+
+// Plans persistent buffers + one frame; returns the peak and the persistent mark.
+size_t plan_bytes(Stream::Impl& im, size_t* persistent) {
+  im.arena.begin_plan();
+  Ctx c = im.ctx();
+  StreamState st;
+  stream_state_init(c, &st);
+  *persistent = im.arena.mark();
+  frame_forward(c, &st, nullptr, 0);
+  frame_forward(c, &st, nullptr, 1);
+  return im.arena.peak();
+}
+
+}  // namespace
+
+Status Stream::plan_arena_bytes(const Model& model, const StreamOptions& opt, size_t* bytes,
+                                std::string* err) {
+  Status s = check_options(model, opt, err);
+  if (s != Status::ok) return s;
+  Impl im;
+  im.model = &model;
+  im.opt = opt;
+  im.gh = opt.height / model.config().patch_size;
+  im.gw = opt.width / model.config().patch_size;
+  if (opt.threads > 0) kernels::set_threads(opt.threads);
+  size_t persistent = 0;
+  *bytes = plan_bytes(im, &persistent);
+  return Status::ok;
+}
+
+Status Stream::create(const Model& model, const StreamOptions& opt, std::string* err) {
+  Status s = check_options(model, opt, err);
+  if (s != Status::ok) return s;
+  std::unique_ptr<Impl> im(new (std::nothrow) Impl());
+  if (!im) return fail(err, Status::out_of_memory, "out of memory");
+  im->model = &model;
+  im->opt = opt;
+  im->gh = opt.height / model.config().patch_size;
+  im->gw = opt.width / model.config().patch_size;
+  if (opt.threads > 0) kernels::set_threads(opt.threads);
+  im->bytes = plan_bytes(*im, &im->persistent_mark);
+  if (opt.arena) {
+    if (reinterpret_cast<uintptr_t>(opt.arena) % Arena::kAlign)
+      return fail(err, Status::invalid_argument, "caller arena must be 64-byte aligned");
+    if (opt.arena_size < im->bytes)
+      return fail(err, Status::out_of_memory,
+                  "caller arena has " + std::to_string(opt.arena_size) + " bytes, " +
+                      std::to_string(im->bytes) + " needed");
+    im->base = static_cast<uint8_t*>(opt.arena);
+  } else {
+    im->owned = std::aligned_alloc(Arena::kAlign,
+                                   (im->bytes + Arena::kAlign - 1) / Arena::kAlign * Arena::kAlign);
+    if (!im->owned)
+      return fail(err, Status::out_of_memory,
+                  "cannot allocate an arena of " + std::to_string(im->bytes) + " bytes");
+    im->base = static_cast<uint8_t*>(im->owned);
+  }
+  // Touch every page once now, so that no frame pays for first-touch page faults.
+  std::memset(im->base, 0, im->bytes);
+  im->arena.begin_run(im->base, im->bytes);
+  Ctx c = im->ctx();
+  stream_state_init(c, &im->state);
+  impl_ = std::move(im);
+  return Status::ok;
+}
+
+Status Stream::step(const float* image_chw, FrameOutputs* out, std::string* err) {
+  if (!impl_) return fail(err, Status::invalid_argument, "stream is not created");
+  if (!image_chw) return fail(err, Status::invalid_argument, "image is null");
+  Impl& im = *impl_;
+  Ctx c = im.ctx();
+  if (im.opt.threads > 0) kernels::set_threads(im.opt.threads);
+  im.arena.release(im.persistent_mark);
+  frame_forward(c, &im.state, image_chw, im.frames);
+  if (im.arena.overflowed())
+    return fail(err, Status::out_of_memory, "arena overflow (planning error)");
+  const int t = im.frames++;
+  if (out) {
+    const StreamState& s = im.state;
+    out->width = im.opt.width;
+    out->height = im.opt.height;
+    out->grid_w = im.gw;
+    out->grid_h = im.gh;
+    out->pts3d_in_self_view = s.pts_self;
+    out->conf_self = s.conf_self;
+    out->pts3d_in_other_view = s.pts_other;
+    out->conf = s.conf_other;
+    out->rgb = s.rgb;
+    std::memcpy(out->camera_pose, s.pose, sizeof(s.pose));
+    std::memcpy(out->camera_c2w, s.c2w, sizeof(s.c2w));
+    out->motion = s.motion;
+    out->frame_index = t;
+  }
+  return Status::ok;
+}
+
+void Stream::reset() {
+  if (!impl_) return;
+  Ctx c = impl_->ctx();
+  stream_state_reset(c, &impl_->state);
+  impl_->frames = 0;
+}
+
+size_t Stream::arena_bytes() const { return impl_ ? impl_->bytes : 0; }
+int Stream::frames_done() const { return impl_ ? impl_->frames : 0; }
+
+}  // namespace mut3r

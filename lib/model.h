@@ -1,0 +1,66 @@
+// The CUT3R forward pass, one frame at a time (engine internal).
+//
+// Everything runs on buffers from the stream's Arena; in plan mode (arena.planning()) the same
+// code only allocates, so planning and running can never disagree. model.cpp is the one
+// readable model file: encoder, decoder, pose retriever, heads, post-processing.
+#pragma once
+
+#include <cstdint>
+
+#include "arena.h"
+#include "mut3r/mut3r.h"
+#include "weights.h"
+
+namespace mut3r {
+
+// Per-attention MUT3R options (all null: plain CUT3R).
+struct AttnGate {
+  const float* key_bias = nullptr;  // [n_k]
+  const float* pair_g = nullptr;    // [n] self-attention pairwise gate scores
+  float beta = 1.0f;
+  const float* row_scale = nullptr; // [n_q]
+  float* key_prob_sum = nullptr;    // [n_k] accumulated probabilities
+};
+
+// Buffers that persist across frames (allocated first in the arena).
+struct StreamState {
+  float* state = nullptr;       // [S, Cd]   recurrent state
+  float* mem = nullptr;         // [M, 2Cd]  pose memory
+  float* init_state = nullptr;  // [S, Cd]   decoder_embed_state(register_tokens), computed once
+  int32_t* img_pos = nullptr;   // [1+N, 2]  (y, x); row 0 is the pose token at (-1, -1)
+  int32_t* state_pos = nullptr; // [S, 2]
+  // Outputs of the last frame.
+  float* pts_self = nullptr;    // [H, W, 3]
+  float* conf_self = nullptr;   // [H, W]
+  float* pts_other = nullptr;   // [H, W, 3]
+  float* conf_other = nullptr;  // [H, W]
+  float* rgb = nullptr;         // [H, W, 3]
+  float* motion = nullptr;      // [N]
+  float pose[7] = {};
+  float c2w[16] = {};
+};
+
+struct Ctx {
+  Arena& arena;
+  const ModelConfig& cfg;
+  const ModelWeights& w;
+  TapFn tap = nullptr;
+  void* tap_user = nullptr;
+  int H = 0, W = 0;        // pixels
+  int gh = 0, gw = 0, N = 0;  // patch grid
+
+  bool plan() const { return arena.planning(); }
+  float* alloc(size_t n) { return arena.alloc_f32(n); }
+  void report(const char* name, int index, const float* data, size_t n) const {
+    if (tap && !arena.planning()) tap(tap_user, name, index, data, n);
+  }
+};
+
+// Allocates the persistent buffers and fills positions / initial state / initial memory.
+void stream_state_init(Ctx& c, StreamState* s);
+// Restores the initial state and memory (frame 0 of a new sequence).
+void stream_state_reset(Ctx& c, StreamState* s);
+// Runs frame `t` on a normalised [3, H, W] image and updates the state.
+void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t);
+
+}  // namespace mut3r

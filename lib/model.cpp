@@ -218,6 +218,14 @@ void pose_retriever_update(Ctx& c, const float* gfeat, const float* ptok, const 
 // ---------------------------------------------------------------------------------------------
 // Decoder: image stream F ([pose; N patches]) and state stream S in lock-step.
 
+// MUT3R options of one decoder pass.
+struct DecoderGating {
+  const float* g = nullptr;               // [1+N] score per image token (g[0] = 0); null: ungated
+  const float* state_key_bias = nullptr;  // [1+N] beta * ln(max(eps, 1 - g))
+  const float* img_row_scale = nullptr;   // [1+N] (1 - g)^beta
+  float* recv = nullptr;                  // [1+N] attention received, summed (probe), or null
+};
+
 struct DecoderOut {
   float* f_out = nullptr;  // [1+N, Cd] dec_norm(F^D)
   float* s_out = nullptr;  // [S, Cd]   dec_norm_state(S^D)
@@ -228,7 +236,7 @@ struct DecoderOut {
 int hook_layer(int D, int i) { return i == 1 ? D * 2 / 4 : D * 3 / 4; }
 
 void decoder_forward(Ctx& c, const StreamState& s, const float* state_in, const float* ptok_in,
-                     const float* enc_out, const DecoderOut& out) {
+                     const float* enc_out, const DecoderOut& out, const DecoderGating& gate) {
   ArenaScope scope(c.arena);
   const ModelConfig& cfg = c.cfg;
   const int Cd = cfg.dec_dim, S = cfg.state_size, n = c.N + 1, D = cfg.dec_depth;
@@ -248,19 +256,70 @@ void decoder_forward(Ctx& c, const StreamState& s, const float* state_in, const 
       st = DecTags{"attn_state0_self_qkv", "attn_state0_cross_q", "attn_state0_cross_k"};
       it = DecTags{"attn_dec0_self_qkv", "attn_dec0_cross_q", "attn_dec0_cross_k"};
     }
+    AttnGate img_self, img_cross, state_cross;
+    const GateParams& gp = c.gate;
+    if (gate.g && l >= gp.l0 && l < gp.l1) {
+      if (gp.self) {
+        img_self.pair_g = gate.g;
+        img_self.beta = gp.beta;
+      }
+      if (gp.state) state_cross.key_bias = gate.state_key_bias;
+      if (gp.img) img_cross.row_scale = gate.img_row_scale;
+    }
+    if (gate.recv && l >= gp.agg0 && l < gp.agg1) img_self.key_prob_sum = gate.recv;
     copy(c, Snext, Sx, size_t(S) * Cd);
     decoder_block_forward(c, Snext, S, F, n, c.w.dec_state[size_t(l)], cfg.state_heads,
-                          s.state_pos, s.img_pos, AttnGate(), AttnGate(), st);
+                          s.state_pos, s.img_pos, AttnGate(), state_cross, st);
     decoder_block_forward(c, F, n, Sx, S, c.w.dec[size_t(l)], cfg.dec_heads, s.img_pos,
-                          s.state_pos, AttnGate(), AttnGate(), it);
+                          s.state_pos, img_self, img_cross, it);
     std::swap(Sx, Snext);
     c.report("dec_img_layer", l, F, size_t(n) * Cd);
     c.report("dec_state_layer", l, Sx, size_t(S) * Cd);
-    if (l + 1 == hook_layer(D, 1)) copy(c, out.hook1, F, size_t(n) * Cd);
-    if (l + 1 == hook_layer(D, 2)) copy(c, out.hook2, F, size_t(n) * Cd);
+    if (out.hook1 && l + 1 == hook_layer(D, 1)) copy(c, out.hook1, F, size_t(n) * Cd);
+    if (out.hook2 && l + 1 == hook_layer(D, 2)) copy(c, out.hook2, F, size_t(n) * Cd);
   }
   layernorm(c, F, n, Cd, c.w.dec_norm, out.f_out);
   layernorm(c, Sx, S, Cd, c.w.dec_norm_state, out.s_out);
+}
+
+// ---------------------------------------------------------------------------------------------
+// MUT3R score and gate tables
+
+// g[1+k] = sigmoid(-tau * z_k), z = standardised attention received by patch k; g[0] = 0.
+// Computed in double from the float probabilities.
+void motion_score(Ctx& c, float* recv, float* g, const char* tap_name) {
+  if (c.plan()) return;
+  const int N = c.N;
+  const int layers = c.gate.agg1 - c.gate.agg0;
+  const double denom = double(layers) * c.cfg.dec_heads * (N + 1);
+  double mean = 0;
+  for (int k = 0; k < N; k++) mean += recv[1 + k] / denom;
+  mean /= N;
+  double var = 0;
+  for (int k = 0; k < N; k++) {
+    const double d = recv[1 + k] / denom - mean;
+    var += d * d;
+  }
+  const double sd = std::sqrt(var / N);
+  g[0] = 0.0f;
+  for (int k = 0; k < N; k++) {
+    const double z = (recv[1 + k] / denom - mean) / (sd + 1e-6);
+    g[1 + k] = float(1.0 / (1.0 + std::exp(c.gate.tau * z)));
+  }
+  // recv now holds the mean received attention a_k (reported, pose column dropped).
+  for (int k = 0; k < N; k++) recv[k] = float(recv[1 + k] / denom);
+  c.report("attn_recv", 0, recv, size_t(N));
+  c.report(tap_name, 0, g + 1, size_t(N));
+}
+
+// Per-token tables of the state and img gates (float32, as the definition).
+void gate_tables(Ctx& c, const float* g, float* key_bias, float* row_scale) {
+  if (c.plan()) return;
+  const float beta = c.gate.beta, eps = 1e-6f;
+  for (int i = 0; i <= c.N; i++) {
+    key_bias[i] = beta * std::log(std::max(eps, 1.0f - g[i]));
+    row_scale[i] = beta == 1.0f ? 1.0f - g[i] : std::pow(1.0f - g[i], beta);
+  }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -539,6 +598,23 @@ void heads_forward(Ctx& c, StreamState* s, const float* enc_out, const DecoderOu
 
 // ---------------------------------------------------------------------------------------------
 
+GateParams resolve_gate(const GateOptions& o, const ModelConfig& cfg) {
+  GateParams p;
+  p.enabled = o.enabled;
+  p.streaming = o.mode == GateMode::streaming;
+  p.beta = o.beta;
+  p.tau = o.tau;
+  p.l0 = o.layer_begin;
+  p.l1 = o.layer_end < 0 ? cfg.dec_depth / 2 : o.layer_end;
+  p.agg0 = o.agg_begin;
+  p.agg1 = o.agg_end < 0 ? cfg.dec_depth : o.agg_end;
+  p.self = o.gate_self;
+  p.state = o.gate_state;
+  p.img = o.gate_img;
+  p.score_override = o.score_override;
+  return p;
+}
+
 void stream_state_init(Ctx& c, StreamState* s) {
   const ModelConfig& cfg = c.cfg;
   const size_t HW = size_t(c.H) * c.W;
@@ -554,6 +630,7 @@ void stream_state_init(Ctx& c, StreamState* s) {
   s->conf_other = c.alloc(HW);
   s->rgb = c.alloc(HW * 3);
   s->motion = c.alloc(size_t(c.N));
+  s->g_next = c.alloc(size_t(c.N + 1));
   linear(c, c.w.register_tokens, S, cfg.enc_dim, c.w.decoder_embed_state, s->init_state, Cd);
   if (c.plan()) return;
   s->img_pos[0] = -1;  // pose token
@@ -575,6 +652,8 @@ void stream_state_reset(Ctx& c, StreamState* s) {
   std::memcpy(s->state, s->init_state, sizeof(float) * size_t(cfg.state_size) * cfg.dec_dim);
   std::memcpy(s->mem, c.w.mem_init, sizeof(float) * size_t(cfg.mem_size) * cfg.mem_dim);
   std::memset(s->motion, 0, sizeof(float) * size_t(c.N));
+  std::memset(s->g_next, 0, sizeof(float) * size_t(c.N + 1));
+  s->gated = false;
 }
 
 void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
@@ -604,7 +683,53 @@ void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
   else
     pose_retriever_inquire(c, gfeat, s->mem, ptok_in);
 
-  decoder_forward(c, *s, s->state, ptok_in, enc_out, d);
+  // Decoder, with MUT3R gating when enabled.
+  const GateParams& gp = c.gate;
+  DecoderGating gate;
+  float* g = gp.enabled ? c.alloc(size_t(N + 1)) : nullptr;
+  float* recv = gp.enabled ? c.alloc(size_t(N + 1)) : nullptr;
+  float* key_bias = gp.enabled ? c.alloc(size_t(N + 1)) : nullptr;
+  float* row_scale = gp.enabled ? c.alloc(size_t(N + 1)) : nullptr;
+  s->gated = false;
+  if (gp.enabled && gp.score_override) {
+    if (!c.plan()) {
+      g[0] = 0.0f;
+      std::memcpy(g + 1, gp.score_override, sizeof(float) * size_t(N));
+    }
+    gate.g = g;
+    s->gated = true;
+  } else if (gp.enabled && !gp.streaming) {
+    // Probe: the ungated decoder gives this frame's score; heads and memory are not run.
+    if (!c.plan()) std::memset(recv, 0, sizeof(float) * size_t(N + 1));
+    DecoderGating probe;
+    probe.recv = recv;
+    decoder_forward(c, *s, s->state, ptok_in, enc_out, d, probe);
+    motion_score(c, recv, g, "g");
+    gate.g = g;
+    s->gated = true;
+  } else if (gp.enabled && t > 0) {
+    copy(c, g, s->g_next, size_t(N + 1));  // score of the previous frame's pass
+    c.report("g", 0, g + 1, size_t(N));
+    gate.g = g;
+    s->gated = true;
+  }
+  if (gate.g) {
+    gate_tables(c, gate.g, key_bias, row_scale);
+    gate.state_key_bias = key_bias;
+    gate.img_row_scale = row_scale;
+  }
+  const bool streaming_probe = gp.enabled && gp.streaming && !gp.score_override;
+  if (streaming_probe) {
+    if (!c.plan()) std::memset(recv, 0, sizeof(float) * size_t(N + 1));
+    gate.recv = recv;
+  }
+  decoder_forward(c, *s, s->state, ptok_in, enc_out, d, gate);
+  if (streaming_probe) {
+    motion_score(c, recv, s->g_next, "g_next");  // gates the next frame
+  }
+  if (!c.plan()) {
+    for (int k = 0; k < N; k++) s->motion[k] = s->gated ? gate.g[1 + k] : 0.0f;
+  }
   if (d.hook1) c.report("head_in_1", 0, d.hook1 + Cd, size_t(N) * Cd);
   if (d.hook2) c.report("head_in_2", 0, d.hook2 + Cd, size_t(N) * Cd);
   c.report("head_in_3", 0, d.f_out, size_t(N + 1) * Cd);

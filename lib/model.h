@@ -35,15 +35,30 @@ struct StreamState {
   float* pts_other = nullptr;   // [H, W, 3]
   float* conf_other = nullptr;  // [H, W]
   float* rgb = nullptr;         // [H, W, 3]
-  float* motion = nullptr;      // [N]
+  float* motion = nullptr;      // [N]   score g that gated the last frame (0: not gated)
+  float* g_next = nullptr;      // [1+N] streaming: score for the next frame (row 0: pose, 0)
+  bool gated = false;           // whether the last frame was gated
   float pose[7] = {};
   float c2w[16] = {};
 };
+
+// Resolved gating options (layer ranges made concrete).
+struct GateParams {
+  bool enabled = false;
+  bool streaming = false;
+  float beta = 1.0f, tau = 1.0f;
+  int l0 = 0, l1 = 0;      // gated layers
+  int agg0 = 0, agg1 = 0;  // layers feeding the score
+  bool self = true, state = true, img = true;
+  const float* score_override = nullptr;  // [N]
+};
+GateParams resolve_gate(const GateOptions& o, const ModelConfig& cfg);
 
 struct Ctx {
   Arena& arena;
   const ModelConfig& cfg;
   const ModelWeights& w;
+  GateParams gate;
   TapFn tap = nullptr;
   void* tap_user = nullptr;
   int H = 0, W = 0;        // pixels

@@ -1,4 +1,5 @@
 // Model (weights) and Stream (per-sequence state + arena): the C++ API.
+#include <cmath>
 #include <cstdlib>
 #include <cstring>
 #include <new>
@@ -83,7 +84,7 @@ struct Stream::Impl {
   int gh = 0, gw = 0;
 
   Ctx ctx() {
-    Ctx c{arena, model->config(), model->weights()};
+    Ctx c{arena, model->config(), model->weights(), resolve_gate(opt.gate, model->config())};
     c.tap = opt.tap;
     c.tap_user = opt.tap_user;
     c.H = opt.height;
@@ -111,6 +112,21 @@ Status check_options(const Model& model, const StreamOptions& opt, std::string* 
   if (opt.width > 8192 || opt.height > 8192)
     return fail(err, Status::invalid_argument, "input size is larger than 8192 pixels");
   if (opt.threads < 0) return fail(err, Status::invalid_argument, "threads must be >= 0");
+  const GateOptions& g = opt.gate;
+  const int D = model.config().dec_depth;
+  const GateParams gp = resolve_gate(g, model.config());
+  if (g.enabled) {
+    if (!(g.beta >= 0.0f) || !std::isfinite(g.beta))
+      return fail(err, Status::invalid_argument, "gate beta must be a finite value >= 0");
+    if (!std::isfinite(g.tau)) return fail(err, Status::invalid_argument, "gate tau must be finite");
+    if (gp.l0 < 0 || gp.l1 > D || gp.l0 > gp.l1)
+      return fail(err, Status::invalid_argument,
+                  "gate layers " + std::to_string(gp.l0) + ":" + std::to_string(gp.l1) +
+                      " must satisfy 0 <= L0 <= L1 <= " + std::to_string(D));
+    if (gp.agg0 < 0 || gp.agg1 > D || gp.agg0 >= gp.agg1)
+      return fail(err, Status::invalid_argument,
+                  "score layers must be a non-empty range within 0:" + std::to_string(D));
+  }
   return Status::ok;
 }
 
@@ -204,6 +220,7 @@ Status Stream::step(const float* image_chw, FrameOutputs* out, std::string* err)
     std::memcpy(out->camera_pose, s.pose, sizeof(s.pose));
     std::memcpy(out->camera_c2w, s.c2w, sizeof(s.c2w));
     out->motion = s.motion;
+    out->gated = s.gated;
     out->frame_index = t;
   }
   return Status::ok;

@@ -38,3 +38,6 @@ set_tests_properties(test_no_alloc PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
 mut3r_test(test_cli test_cli.cpp)
 set_tests_properties(test_cli PROPERTIES FIXTURES_REQUIRED golden_gguf)
+
+mut3r_test(test_gating test_gating.cpp)
+set_tests_properties(test_gating PROPERTIES FIXTURES_REQUIRED golden_gguf)

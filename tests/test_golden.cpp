@@ -2,6 +2,7 @@
 // every output and the key intermediates.
 #include <doctest/doctest.h>
 
+#include <cmath>
 #include <map>
 #include <string>
 #include <vector>
@@ -55,6 +56,10 @@ void check_qk(const std::string& what, const std::vector<float>& ours, const mut
       if (std::fabs(ours[i] - ref[i]) <= 1e-5 * std::fabs(ref[i])) close++;
     CHECK_MESSAGE(double(close) >= 0.99 * double(ref.size()),
                   what << ": only " << close << " of " << ref.size() << " within 1e-5 relative");
+    // The rest may differ by a flipped fp16 rounding (of this value or of its RoPE partner):
+    // a few half-precision steps, far below 1e-3 of the tensor's range.
+    test::check_rel(what, ours.data(), ref, ours.size(), 1e-3);
+    return;
   }
   test::check_rel(what, ours.data(), ref, ours.size(), 1e-4);
 }
@@ -71,6 +76,7 @@ void run_golden(const std::string& model_name) {
   mut3r::StreamOptions opt;
   opt.height = int(img0.shape[2]);
   opt.width = int(img0.shape[3]);
+  opt.gate.enabled = false;  // plain CUT3R
   Taps taps;
   opt.tap = &Taps::fn;
   opt.tap_user = &taps;

@@ -93,8 +93,12 @@ TEST_CASE("Stream::step does no heap allocation, from the first frame on") {
     mut3r::StreamOptions opt;
     opt.height = int(frames[0].shape[2]);
     opt.width = int(frames[0].shape[3]);
-    for (int caller_arena = 0; caller_arena < 2; caller_arena++) {
-      CAPTURE(caller_arena);
+    for (int variant = 0; variant < 4; variant++) {
+      // 0: ungated, own arena; 1: ungated, caller's arena; 2: two-pass gating; 3: streaming.
+      const bool caller_arena = variant == 1;
+      opt.gate.enabled = variant >= 2;
+      opt.gate.mode = variant == 3 ? mut3r::GateMode::streaming : mut3r::GateMode::two_pass;
+      CAPTURE(variant);
       std::vector<unsigned char> buf;
       if (caller_arena) {
         size_t bytes = 0;

@@ -52,6 +52,30 @@ class Model {
 // "dec_img_layer" (index = layer), "state_new"; data is valid during the call only.
 using TapFn = void (*)(void* user, const char* name, int index, const float* data, size_t n);
 
+// MUT3R motion gating (docs/gating.md). The score g of each patch comes from the attention
+// it receives in the decoder's image self-attention; layers [layer_begin, layer_end) are then
+// biased so that moving content does not leak into the state and the pose.
+enum class GateMode : int {
+  two_pass = 0,   // probe pass (decoder only, ungated) then the gated pass: exact, default
+  streaming = 1,  // one pass: frame t is gated with the score of frame t-1's pass
+};
+struct GateOptions {
+  bool enabled = true;     // false: plain CUT3R
+  float beta = 1.0f;       // gate sharpness; 0 disables the effect
+  float tau = 1.0f;        // sigmoid temperature of the score
+  int layer_begin = 0;     // gated decoder blocks [layer_begin, layer_end)
+  int layer_end = -1;      // -1: dec_depth / 2
+  int agg_begin = 0;       // layers whose self-attention feeds the score
+  int agg_end = -1;        // -1: dec_depth
+  bool gate_self = true;   // image self-attention, pairwise
+  bool gate_state = true;  // image-to-state: state queries, per image key
+  bool gate_img = true;    // state-to-image: image query rows scaled
+  GateMode mode = GateMode::two_pass;
+  // Optional [grid_h * grid_w] score used instead of the probe's for every frame (an external
+  // motion prior, or a fixed map for experiments); must stay valid while the stream lives.
+  const float* score_override = nullptr;
+};
+
 struct StreamOptions {
   int width = 0;    // fixed input size in pixels, multiples of the patch size
   int height = 0;
@@ -60,6 +84,7 @@ struct StreamOptions {
   // create(). Use Stream::plan_arena_bytes to size it.
   void* arena = nullptr;
   size_t arena_size = 0;
+  GateOptions gate;
   TapFn tap = nullptr;
   void* tap_user = nullptr;
 };
@@ -75,7 +100,8 @@ struct FrameOutputs {
   const float* rgb = nullptr;                  // [H, W, 3], in [-1, 1]
   float camera_pose[7] = {};                   // tx ty tz qw qx qy qz (camera-to-world)
   float camera_c2w[16] = {};                   // row-major 4x4
-  const float* motion = nullptr;               // [grid_h, grid_w] MUT3R score g (0 if ungated)
+  const float* motion = nullptr;  // [grid_h, grid_w] MUT3R score g that gated this frame (0: not gated)
+  bool gated = false;             // whether this frame was gated
   int frame_index = 0;
 };
 

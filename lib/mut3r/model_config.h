@@ -84,4 +84,18 @@ using ShapeLookup = std::function<bool(const std::string& torch_name, std::vecto
 bool derive_config(const ShapeLookup& shapes, const std::string& constructor, ModelConfig* cfg,
                    std::string* err);
 
+// Checks a config for internal consistency (positive and bounded dims, head widths dividing the
+// model widths and divisible by 4 where RoPE applies, state_pos_width and mem_dim rules, mlp
+// ratio 4). Used by derive_config and config_from_gguf. On failure sets *err naming the field.
+bool validate_config(const ModelConfig& cfg, std::string* err);
+
+// The checkpoint tensors image-only inference never uses, with their expected shapes (torch
+// names): ray-map encoder (`ray_enc_depth` blocks), masked tokens, the DPT `scratch.layer_rn.*`
+// aliases and `refinenet4.resConfUnit1`. A converter accepts exactly these besides
+// expected_tensors().
+std::vector<TensorSpec> unused_tensors(const ModelConfig& cfg, int ray_enc_depth);
+
+// Inverse of gguf_name_from_torch for the names of expected_tensors().
+std::string torch_name_from_gguf(const std::string& gguf_name);
+
 }  // namespace mut3r

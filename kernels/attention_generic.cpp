@@ -6,6 +6,7 @@
 #include <cstring>
 
 #include "kernels.h"
+#include "kernels_internal.h"
 
 #ifdef _OPENMP
 #include <omp.h>
@@ -29,7 +30,7 @@ void attention(const AttentionArgs& a) {
   // beta == 1: the pairwise gate is a factor on the exponentials (no log per element).
   const bool pair_mul = a.pair_g && a.pair_beta == 1.0f;
 
-#pragma omp parallel num_threads(T)
+#pragma omp parallel num_threads(threads_for(double(a.n_q) * nk * hd * a.n_heads * 2))
   {
 #ifdef _OPENMP
     const int tid = omp_get_thread_num();

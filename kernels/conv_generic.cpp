@@ -12,7 +12,7 @@ void conv2d(const Conv2dArgs& a) {
   const int k = a.k, KK = k * k;
   const int64_t HWo = int64_t(a.h_out) * a.w_out;
   const int64_t row_len = int64_t(a.c_in) * KK;
-#pragma omp parallel for schedule(static) num_threads(max_threads())
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(a.c_out) * HWo * row_len))
   for (int co = 0; co < a.c_out; co++) {
     // f32 weights are read in place; f16 / q8_0 are converted per tap.
     const float* wr = a.weight.type == WeightType::f32
@@ -65,7 +65,7 @@ void conv2d(const Conv2dArgs& a) {
 void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float* weight,
                            const float* bias, int c_out, int k, float* out) {
   const int Ho = h * k, Wo = w * k;
-#pragma omp parallel for schedule(static) num_threads(max_threads())
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(c_out) * Ho * Wo * c_in))
   for (int co = 0; co < c_out; co++) {
     float* o = out + int64_t(co) * Ho * Wo;
     for (int y = 0; y < h; y++) {
@@ -87,7 +87,7 @@ void upsample2x_bilinear_ac(const float* in, int C, int h, int w, float* out) {
   const int Ho = 2 * h, Wo = 2 * w;
   const float sy = Ho > 1 ? float(h - 1) / float(Ho - 1) : 0.0f;
   const float sx = Wo > 1 ? float(w - 1) / float(Wo - 1) : 0.0f;
-#pragma omp parallel for schedule(static) num_threads(max_threads())
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(C) * Ho * Wo * 4))
   for (int c = 0; c < C; c++) {
     const float* ip = in + int64_t(c) * h * w;
     float* op = out + int64_t(c) * Ho * Wo;

@@ -19,6 +19,10 @@ struct BlockQ8_0 {
 };
 static_assert(sizeof(BlockQ8_0) == 34, "Q8_0 block is 34 bytes");
 
+// Threads for a parallel region doing about `work` multiply-adds: tiny ops stay on one thread
+// (waking a team costs more than they do).
+inline int threads_for(double work) { return work < 32768.0 ? 1 : max_threads(); }
+
 // Converts row `r` of W to float (n = W.cols values).
 void weight_row_to_f32(const Matrix& W, int64_t r, float* out);
 

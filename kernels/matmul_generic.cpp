@@ -66,7 +66,7 @@ inline float dot_weight_row(const float* xr, const Matrix& W, int64_t n) {
 void linear_generic(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                     float* y, int64_t ldy, Epilogue ep) {
   const int64_t N = W.rows;
-#pragma omp parallel for collapse(2) schedule(static) num_threads(max_threads())
+#pragma omp parallel for collapse(2) schedule(static) num_threads(threads_for(double(M) * N * W.cols))
   for (int64_t m = 0; m < M; m++) {
     for (int64_t n = 0; n < N; n++) {
       float acc = dot_weight_row(x + m * ldx, W, n);

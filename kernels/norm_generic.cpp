@@ -2,6 +2,7 @@
 #include <cmath>
 
 #include "kernels.h"
+#include "kernels_internal.h"
 
 namespace mut3r {
 namespace kernels {
@@ -9,7 +10,7 @@ namespace kernels {
 void layernorm(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
                const float* b, float eps, float* y, int64_t ldy, const float* mod_scale,
                const float* mod_shift) {
-#pragma omp parallel for schedule(static) num_threads(max_threads())
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(rows) * C * 4))
   for (int64_t r = 0; r < rows; r++) {
     const float* xr = x + r * ldx;
     float* yr = y + r * ldy;
@@ -33,7 +34,7 @@ void layernorm(const float* x, int64_t rows, int64_t ldx, int64_t C, const float
 }
 
 void gelu(float* x, int64_t n) {
-#pragma omp parallel for schedule(static) num_threads(max_threads())
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(n) * 16))
   for (int64_t i = 0; i < n; i++) x[i] = 0.5f * x[i] * (1.0f + std::erf(x[i] * 0.70710678118654752440f));
 }
 

@@ -13,7 +13,7 @@ void rope2d(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim, cons
   // theta_j = f0 / base^(j/Q), computed in float like the reference.
   float theta[64];
   for (int j = 0; j < Q && j < 64; j++) theta[j] = f0 * (1.0f / std::pow(base, float(j) / float(Q)));
-#pragma omp parallel for schedule(static) num_threads(max_threads())
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(rows) * n_heads * head_dim * 4))
   for (int64_t r = 0; r < rows; r++) {
     float* xr = x + r * ldx;
     for (int half = 0; half < 2; half++) {

@@ -4,6 +4,7 @@
 #include "model.h"
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <cstring>
 
@@ -656,7 +657,33 @@ void stream_state_reset(Ctx& c, StreamState* s) {
   s->gated = false;
 }
 
+namespace {
+// Accumulates wall time into one stage after another (nothing in plan mode).
+class StageTimer {
+ public:
+  StageTimer(const Ctx& c, double* first) : on_(!c.plan()), dst_(first), t0_(clock::now()) {}
+  void next(double* dst) {
+    stop();
+    dst_ = dst;
+  }
+  void stop() {
+    const auto t1 = clock::now();
+    if (on_ && dst_) *dst_ += std::chrono::duration<double, std::milli>(t1 - t0_).count();
+    t0_ = t1;
+    dst_ = nullptr;
+  }
+  ~StageTimer() { stop(); }
+
+ private:
+  using clock = std::chrono::steady_clock;
+  bool on_;
+  double* dst_;
+  clock::time_point t0_;
+};
+}  // namespace
+
 void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
+  s->timing = StageTimes();
   ArenaScope scope(c.arena);
   const ModelConfig& cfg = c.cfg;
   const int N = c.N, Ce = cfg.enc_dim, Cd = cfg.dec_dim, S = cfg.state_size;
@@ -671,7 +698,9 @@ void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
   d.hook2 = dpt ? c.alloc(size_t(N + 1) * Cd) : nullptr;
   float* mem_new = c.alloc(size_t(cfg.mem_size) * cfg.mem_dim);
 
+  StageTimer timer(c, &s->timing.encoder_ms);
   encoder_forward(c, *s, image_chw, enc_out);
+  timer.next(&s->timing.retriever_ms);
   if (!c.plan()) {  // global image feature: mean over patches of the encoder output
     for (int ch = 0; ch < Ce; ch++) gfeat[ch] = 0.0f;
     for (int n = 0; n < N; n++)
@@ -703,6 +732,7 @@ void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
     if (!c.plan()) std::memset(recv, 0, sizeof(float) * size_t(N + 1));
     DecoderGating probe;
     probe.recv = recv;
+    timer.next(&s->timing.probe_ms);
     decoder_forward(c, *s, s->state, ptok_in, enc_out, d, probe);
     motion_score(c, recv, g, "g");
     gate.g = g;
@@ -723,6 +753,7 @@ void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
     if (!c.plan()) std::memset(recv, 0, sizeof(float) * size_t(N + 1));
     gate.recv = recv;
   }
+  timer.next(&s->timing.decoder_ms);
   decoder_forward(c, *s, s->state, ptok_in, enc_out, d, gate);
   if (streaming_probe) {
     motion_score(c, recv, s->g_next, "g_next");  // gates the next frame
@@ -733,8 +764,11 @@ void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
   if (d.hook1) c.report("head_in_1", 0, d.hook1 + Cd, size_t(N) * Cd);
   if (d.hook2) c.report("head_in_2", 0, d.hook2 + Cd, size_t(N) * Cd);
   c.report("head_in_3", 0, d.f_out, size_t(N + 1) * Cd);
+  timer.next(&s->timing.retriever_ms);
   pose_retriever_update(c, gfeat, d.f_out, s->mem, mem_new);
+  timer.next(&s->timing.heads_ms);
   heads_forward(c, s, enc_out, d);
+  timer.stop();
 
   copy(c, s->state, d.s_out, size_t(S) * Cd);
   copy(c, s->mem, mem_new, size_t(cfg.mem_size) * cfg.mem_dim);

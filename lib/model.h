@@ -38,6 +38,7 @@ struct StreamState {
   float* motion = nullptr;      // [N]   score g that gated the last frame (0: not gated)
   float* g_next = nullptr;      // [1+N] streaming: score for the next frame (row 0: pose, 0)
   bool gated = false;           // whether the last frame was gated
+  StageTimes timing;            // of the last frame
   float pose[7] = {};
   float c2w[16] = {};
 };

@@ -221,6 +221,7 @@ Status Stream::step(const float* image_chw, FrameOutputs* out, std::string* err)
     std::memcpy(out->camera_c2w, s.c2w, sizeof(s.c2w));
     out->motion = s.motion;
     out->gated = s.gated;
+    out->timing = s.timing;
     out->frame_index = t;
   }
   return Status::ok;

@@ -24,6 +24,7 @@ set_tests_properties(convert_golden_models PROPERTIES FIXTURES_SETUP golden_gguf
 mut3r_test(test_kernels test_kernels.cpp)
 mut3r_test(test_preprocess test_preprocess.cpp)
 mut3r_test(test_io test_io.cpp)
+set_tests_properties(test_io PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
 mut3r_test(test_convert test_convert.cpp)
 target_link_libraries(test_convert PRIVATE mut3r_pth)

@@ -1,1 +1,609 @@
+// mut3r_edge end to end: error handling (exit codes, messages, no crash) and golden runs.
 #include <doctest/doctest.h>
+
+#include <dirent.h>
+#include <fcntl.h>
+#include <spawn.h>
+#include <sys/stat.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <iterator>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "mut3r/io.h"
+
+#define STB_IMAGE_STATIC
+#define STB_IMAGE_IMPLEMENTATION
+#if defined(__GNUC__)
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wunused-function"
+#pragma GCC diagnostic ignored "-Wmissing-field-initializers"
+#pragma GCC diagnostic ignored "-Wsign-compare"
+#endif
+#include <stb/stb_image.h>
+#if defined(__GNUC__)
+#pragma GCC diagnostic pop
+#endif
+
+extern char** environ;
+
+using mut3r::Status;
+
+namespace {
+
+const std::string kData = MUT3R_TEST_DATA;
+const std::string kOut = MUT3R_TEST_OUT;
+const std::string kKeys[7] = {"pts3d_in_self_view", "conf_self", "pts3d_in_other_view", "conf",
+                              "rgb",                "camera_pose", "camera_c2w"};
+
+bool exists(const std::string& p) {
+  struct stat st;
+  return stat(p.c_str(), &st) == 0;
+}
+
+std::string read_text(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+}
+
+void remove_tree(const std::string& path) {
+  struct stat st;
+  if (lstat(path.c_str(), &st) != 0) return;
+  if (S_ISDIR(st.st_mode)) {
+    if (DIR* d = opendir(path.c_str())) {
+      std::vector<std::string> names;
+      while (dirent* e = readdir(d)) {
+        std::string n = e->d_name;
+        if (n != "." && n != "..") names.push_back(n);
+      }
+      closedir(d);
+      for (const auto& n : names) remove_tree(path + "/" + n);
+    }
+    rmdir(path.c_str());
+  } else {
+    unlink(path.c_str());
+  }
+}
+
+// A fresh, empty folder under MUT3R_TEST_OUT/cli.
+std::string fresh_dir(const std::string& name) {
+  const std::string base = kOut + "/cli";
+  mkdir(base.c_str(), 0777);
+  const std::string d = base + "/" + name;
+  remove_tree(d);
+  mkdir(d.c_str(), 0777);
+  return d;
+}
+
+struct Run {
+  bool exited = false;   // terminated normally (not by a signal)
+  int code = -1;         // exit status
+  int signal = 0;
+  std::string out, err;  // stdout, stderr
+};
+
+// Runs mut3r_edge with `args` (no shell), capturing stdout and stderr.
+Run run_edge(const std::vector<std::string>& args, const std::string& log_dir) {
+  const std::string out_path = log_dir + "/stdout.txt", err_path = log_dir + "/stderr.txt";
+  std::vector<std::string> argv_s = {MUT3R_EDGE_EXE};
+  argv_s.insert(argv_s.end(), args.begin(), args.end());
+  std::vector<char*> argv;
+  for (auto& s : argv_s) argv.push_back(&s[0]);
+  argv.push_back(nullptr);
+
+  posix_spawn_file_actions_t fa;
+  posix_spawn_file_actions_init(&fa);
+  posix_spawn_file_actions_addopen(&fa, 1, out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  posix_spawn_file_actions_addopen(&fa, 2, err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  pid_t pid = 0;
+  Run r;
+  int rc = posix_spawn(&pid, argv[0], &fa, nullptr, argv.data(), environ);
+  posix_spawn_file_actions_destroy(&fa);
+  if (rc != 0) {
+    r.err = std::string("posix_spawn failed: ") + strerror(rc);
+    return r;
+  }
+  int status = 0;
+  while (waitpid(pid, &status, 0) < 0 && errno == EINTR) {
+  }
+  if (WIFEXITED(status)) {
+    r.exited = true;
+    r.code = WEXITSTATUS(status);
+  } else if (WIFSIGNALED(status)) {
+    r.signal = WTERMSIG(status);
+  }
+  r.out = read_text(out_path);
+  r.err = read_text(err_path);
+  return r;
+}
+
+std::string describe(const Run& r) {
+  std::ostringstream s;
+  s << "exited=" << r.exited << " code=" << r.code << " signal=" << r.signal << "\nstderr: " << r.err
+    << "\nstdout: " << r.out.substr(0, 500);
+  return s.str();
+}
+
+// Every error: a normal exit with the expected code, one "mut3r_edge: error: " line
+// containing `word`.
+void check_error(const Run& r, int code, const std::string& word) {
+  INFO(describe(r));
+  CHECK(r.exited);
+  CHECK(r.signal == 0);
+  CHECK(r.code == code);
+  CHECK(r.err.find("mut3r_edge: error: ") != std::string::npos);
+  CHECK(r.err.find(word) != std::string::npos);
+  // The error is a single line at the end of stderr.
+  auto pos = r.err.find("mut3r_edge: error: ");
+  if (pos != std::string::npos) {
+    auto nl = r.err.find('\n', pos);
+    CHECK(nl == r.err.size() - 1);
+  }
+}
+
+std::string gguf(const std::string& name) { return kOut + "/" + name + ".gguf"; }
+std::string golden(const std::string& name) { return kData + "/golden/" + name; }
+
+std::string idx3(int t) {
+  char b[16];
+  snprintf(b, sizeof b, "%03d", t);
+  return b;
+}
+std::string idx6(int t) {
+  char b[16];
+  snprintf(b, sizeof b, "%06d", t);
+  return b;
+}
+
+mut3r::NpyArray load_npy(const std::string& path) {
+  mut3r::NpyArray a;
+  std::string err;
+  REQUIRE_MESSAGE(mut3r::npy_read(path, &a, &err) == Status::ok, err);
+  return a;
+}
+
+float max_abs(const std::vector<float>& a) {
+  float m = 0;
+  for (float v : a) m = std::max(m, std::fabs(v));
+  return m;
+}
+
+float max_diff(const std::vector<float>& a, const std::vector<float>& b) {
+  float m = 0;
+  for (size_t i = 0; i < a.size() && i < b.size(); i++) {
+    float d = std::fabs(a[i] - b[i]);
+    if (!(d <= m)) m = d;  // NaN -> NaN, fails the comparison below
+  }
+  return m;
+}
+
+void copy_file(const std::string& from, const std::string& to, size_t limit) {
+  std::string s = read_text(from);
+  if (s.size() > limit) s.resize(limit);
+  std::ofstream f(to, std::ios::binary);
+  f.write(s.data(), std::streamsize(s.size()));
+}
+
+uint16_t depth_mm(float z) {
+  if (!std::isfinite(z)) return 0;
+  double mm = std::round(double(z) * 1000.0);
+  return mm <= 0 ? 0 : mm >= 65535 ? 65535 : uint16_t(mm);
+}
+
+// Compares a full golden run's files with CUT3R's outputs and checks the derived files.
+// `ref_dir` is the folder of reference outputs in the model's golden folder ("out" for plain
+// CUT3R, "mut3r/<variant>" for gated runs); `gate_args` select the mode.
+void check_golden_run(const std::string& model, const std::string& ref_dir,
+                      const std::vector<std::string>& gate_args, const std::string& tag) {
+  const std::string g = golden(model);
+  REQUIRE_MESSAGE(exists(gguf(model)), gguf(model) << " missing: run convert_golden_models");
+  const std::string dir = fresh_dir("golden_" + tag);
+  const std::string outdir = dir + "/out";
+  std::vector<std::string> args = {"-m", gguf(model), "-o", outdir, "--npy"};
+  args.insert(args.end(), gate_args.begin(), gate_args.end());
+  args.push_back(g + "/frames");
+  Run r = run_edge(args, dir);
+  const bool gated = std::find(gate_args.begin(), gate_args.end(), "--no-gate") == gate_args.end();
+  REQUIRE_MESSAGE(r.exited, describe(r));
+  REQUIRE_MESSAGE(r.code == 0, describe(r));
+  // Progress and summary on stderr.
+  CHECK(r.err.find("frame 1/6 frame_000.png") != std::string::npos);
+  CHECK(r.err.find("frame 6/6 frame_005.png") != std::string::npos);
+  CHECK(r.err.find("ms") != std::string::npos);
+  CHECK(r.err.find("peak RSS") != std::string::npos);
+  CHECK(r.err.find("arena") != std::string::npos);
+
+  const int n_frames = 6;
+  int H = 0, W = 0;
+  std::vector<float> pose_ref[n_frames], pose_own[n_frames];
+  size_t expected_points = 0;
+  for (int t = 0; t < n_frames; t++) {
+    for (const std::string& key : kKeys) {
+      CAPTURE(t);
+      CAPTURE(key);
+      const std::string own_p = outdir + "/" + idx3(t) + "_" + key + ".npy";
+      REQUIRE_MESSAGE(exists(own_p), own_p);
+      mut3r::NpyArray own = load_npy(own_p);
+      mut3r::NpyArray ref = load_npy(g + "/" + ref_dir + "/" + idx3(t) + "_" + key + ".npy");
+      REQUIRE(own.shape == ref.shape);
+      const float d = max_diff(own.data, ref.data);
+      if (key == "camera_pose" || key == "camera_c2w") {
+        CHECK(d <= 1e-4f);
+      } else {
+        CHECK(d <= 2e-4f * max_abs(ref.data));
+      }
+      if (key == "camera_pose") {
+        pose_ref[t] = ref.data;
+        pose_own[t] = own.data;
+      }
+    }
+    // The motion score: <ttt>_motion.npy [N] (zeros if not gated), motion/<t>.npy [gh, gw]
+    // and the heat map motion/<t>.png, only when gated.
+    mut3r::NpyArray own_motion = load_npy(outdir + "/" + idx3(t) + "_motion.npy");
+    if (gated) {
+      mut3r::NpyArray own_g = own_motion;
+      mut3r::NpyArray ref_g = load_npy(g + "/" + ref_dir + "/" + idx3(t) + "_g.npy");
+      CHECK(own_g.shape == ref_g.shape);
+      CHECK(max_diff(own_g.data, ref_g.data) <= 1e-4f);
+      mut3r::NpyArray m = load_npy(outdir + "/motion/" + idx6(t) + ".npy");
+      REQUIRE(m.shape.size() == 2);
+      CHECK(m.shape[0] * m.shape[1] == int64_t(own_g.data.size()));
+      CHECK(m.data == own_g.data);
+      int pw = 0, ph = 0, pc = 0;
+      unsigned char* png = stbi_load((outdir + "/motion/" + idx6(t) + ".png").c_str(), &pw, &ph, &pc, 3);
+      REQUIRE(png != nullptr);
+      const mut3r::NpyArray cs = load_npy(outdir + "/" + idx3(t) + "_conf_self.npy");
+      REQUIRE(cs.shape.size() == 3);
+      const int mh = int(cs.shape[1]), mw = int(cs.shape[2]);
+      CHECK(pw == mw);
+      CHECK(ph == mh);
+      // The heat map follows the score: a patch with a larger g is brighter (R+G+B).
+      const int gw = int(m.shape[1]), scale = mw / gw;
+      size_t hi = 0, lo = 0;
+      for (size_t i = 0; i < m.data.size(); i++) {
+        if (m.data[i] > m.data[hi]) hi = i;
+        if (m.data[i] < m.data[lo]) lo = i;
+      }
+      auto bright = [&](size_t i) {
+        const size_t y = (i / gw) * scale + scale / 2, x = (i % gw) * scale + scale / 2;
+        const unsigned char* px = png + (y * size_t(mw) + x) * 3;
+        return int(px[0]) + px[1] + px[2];
+      };
+      if (m.data[hi] > m.data[lo] + 0.05f) CHECK(bright(hi) > bright(lo));
+      stbi_image_free(png);
+    } else {
+      CHECK(own_motion.data == std::vector<float>(own_motion.data.size(), 0.0f));
+      CHECK(!exists(outdir + "/motion"));
+    }
+    // Derived per-frame files, from the run's own outputs.
+    mut3r::NpyArray pts = load_npy(outdir + "/" + idx3(t) + "_pts3d_in_self_view.npy");
+    mut3r::NpyArray conf = load_npy(outdir + "/" + idx3(t) + "_conf_self.npy");
+    REQUIRE(pts.shape.size() == 4);
+    H = int(pts.shape[1]);
+    W = int(pts.shape[2]);
+    const size_t HW = size_t(H) * size_t(W);
+
+    mut3r::NpyArray depth = load_npy(outdir + "/depth/" + idx6(t) + ".npy");
+    CHECK(depth.shape == std::vector<int64_t>{H, W});
+    REQUIRE(depth.data.size() == HW);
+    bool depth_same = true;
+    for (size_t i = 0; i < HW; i++) depth_same &= depth.data[i] == pts.data[3 * i + 2];
+    CHECK(depth_same);
+
+    mut3r::NpyArray c = load_npy(outdir + "/conf/" + idx6(t) + ".npy");
+    CHECK(c.shape == std::vector<int64_t>{H, W});
+    CHECK(c.data == conf.data);
+
+    const std::string png = outdir + "/depth/" + idx6(t) + ".png";
+    int pw = 0, ph = 0, pc = 0;
+    CHECK(stbi_is_16_bit(png.c_str()) == 1);
+    stbi_us* d16 = stbi_load_16(png.c_str(), &pw, &ph, &pc, 0);
+    REQUIRE_MESSAGE(d16 != nullptr, png);
+    CHECK(pw == W);
+    CHECK(ph == H);
+    CHECK(pc == 1);
+    size_t bad = 0;
+    for (size_t i = 0; i < HW; i++) bad += d16[i] != depth_mm(pts.data[3 * i + 2]);
+    CHECK(bad == 0);
+    stbi_image_free(d16);
+
+    for (size_t i = 0; i < HW; i++) expected_points += conf.data[i] > 1.5f;
+  }
+
+  // trajectory.txt: TUM lines t tx ty tz qx qy qz qw, comments allowed.
+  {
+    std::istringstream is(read_text(outdir + "/trajectory.txt"));
+    std::string line;
+    int n = 0;
+    while (std::getline(is, line)) {
+      if (line.empty() || line[0] == '#') continue;
+      REQUIRE(n < n_frames);
+      std::istringstream ls(line);
+      double v[8];
+      for (double& x : v) REQUIRE(bool(ls >> x));
+      CHECK(v[0] == double(n));
+      const int order[7] = {0, 1, 2, 4, 5, 6, 3};
+      for (int i = 0; i < 7; i++) {
+        CHECK(std::fabs(v[1 + i] - pose_ref[n][size_t(order[i])]) <= 1e-4);
+        CHECK(float(v[1 + i]) == pose_own[n][size_t(order[i])]);  // lossless text
+      }
+      n++;
+    }
+    CHECK(n == n_frames);
+  }
+
+  // points.ply: header, count, byte size; the first point is R X + t of frame 0.
+  {
+    const std::string ply = read_text(outdir + "/points.ply");
+    const std::string end = "end_header\n";
+    const size_t he = ply.find(end);
+    REQUIRE(he != std::string::npos);
+    const std::string header = ply.substr(0, he + end.size());
+    CHECK(header.compare(0, 4, "ply\n") == 0);
+    CHECK(header.find("format binary_little_endian 1.0\n") != std::string::npos);
+    const char* props =
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n";
+    CHECK(header.find(props) != std::string::npos);
+    const size_t ev = header.find("element vertex ");
+    REQUIRE(ev != std::string::npos);
+    const unsigned long long count = strtoull(header.c_str() + ev + 15, nullptr, 10);
+    CHECK(count == expected_points);
+    CHECK(ply.size() == header.size() + 15 * count);
+
+    mut3r::NpyArray pts = load_npy(outdir + "/000_pts3d_in_self_view.npy");
+    mut3r::NpyArray conf = load_npy(outdir + "/000_conf_self.npy");
+    mut3r::NpyArray c2w = load_npy(outdir + "/000_camera_c2w.npy");
+    mut3r::NpyArray img = load_npy(g + "/inputs/img_000.npy");  // [1,3,H,W] preprocessed
+    size_t first = 0;
+    while (first < conf.data.size() && !(conf.data[first] > 1.5f)) first++;
+    if (count > 0 && first < conf.data.size()) {
+      const uint8_t* v = reinterpret_cast<const uint8_t*>(ply.data() + header.size());
+      const float* X = &pts.data[3 * first];
+      for (int r = 0; r < 3; r++) {
+        float f;
+        memcpy(&f, v + 4 * r, 4);  // little-endian host assumed by this check
+        const float* R = &c2w.data[size_t(4 * r)];
+        const double want = double(R[0]) * X[0] + double(R[1]) * X[1] + double(R[2]) * X[2] + R[3];
+        CHECK(std::fabs(f - want) <= 1e-5 * std::max(1.0, std::fabs(want)));
+      }
+      const size_t HW = conf.data.size();
+      for (int ch = 0; ch < 3; ch++) {
+        const double want = std::round((double(img.data[size_t(ch) * HW + first]) + 1) / 2 * 255);
+        CHECK(std::fabs(double(v[12 + ch]) - want) <= 1.0);
+      }
+    }
+  }
+}
+
+}  // namespace
+
+// ---- errors --------------------------------------------------------------------------------
+
+TEST_CASE("cli: help and usage errors") {
+  const std::string d = fresh_dir("usage");
+  Run r = run_edge({"--help"}, d);
+  CHECK(r.exited);
+  CHECK(r.code == 0);
+  for (const char* opt : {"-m", "-o", "--size", "--long-side", "--threads", "--conf-thr", "--npy",
+                          "--no-gate", "--gate-mode", "--beta", "--tau", "--gates", "--gate-layers",
+                          "--quiet", "--help", "points.ply", "trajectory.txt", "motion/"})
+    CHECK_MESSAGE(r.out.find(opt) != std::string::npos, std::string(opt));
+
+  check_error(run_edge({}, d), 2, "model");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--bogus", "f.png"}, d), 2, "--bogus");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--bogus", "f.png"}, d), 2, "unknown option");
+  check_error(run_edge({"-o", d + "/o", "f.png", "-m"}, d), 2, "needs a value");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "f.png", "--threads"}, d), 2, "needs a value");
+  check_error(run_edge({"-m", "x.gguf", "f.png"}, d), 2, "output");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o"}, d), 2, "frames");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--size", "banana", "f.png"}, d), 2, "--size");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--size", "0x16", "f.png"}, d), 2, "--size");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--threads", "-3", "f.png"}, d), 2, "--threads");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--conf-thr", "abc", "f.png"}, d), 2,
+              "--conf-thr");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--npy=yes", "f.png"}, d), 2, "--npy");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--no-gate", "--beta", "2", "f.png"}, d),
+              2, "--no-gate");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--gate-mode", "fast", "f.png"}, d), 2,
+              "--gate-mode");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--gate-layers", "3:1", "f.png"}, d), 2,
+              "--gate-layers");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--beta", "-1", "f.png"}, d), 2,
+              "--beta");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--gates", "self,bogus", "f.png"}, d), 2,
+              "--gates");
+}
+
+TEST_CASE("cli: missing model file") {
+  const std::string d = fresh_dir("missing_model");
+  Run r = run_edge({"-m", d + "/nope.gguf", "-o", d + "/o", golden("tiny-dpt") + "/frames"}, d);
+  check_error(r, 1, "nope.gguf");
+  check_error(r, 1, "model");
+}
+
+TEST_CASE("cli: truncated GGUF") {
+  REQUIRE_MESSAGE(exists(gguf("tiny-dpt")), "run convert_golden_models first");
+  const std::string d = fresh_dir("truncated");
+  const std::string half = d + "/half.gguf";
+  struct stat st;
+  REQUIRE(stat(gguf("tiny-dpt").c_str(), &st) == 0);
+  copy_file(gguf("tiny-dpt"), half, size_t(st.st_size) / 2);
+  check_error(run_edge({"-m", half, "-o", d + "/o", golden("tiny-dpt") + "/frames"}, d), 1, "model");
+  // Not a GGUF at all.
+  const std::string text = d + "/text.gguf";
+  copy_file(kData + "/golden/tiny-dpt/config.json", text, 1 << 20);
+  check_error(run_edge({"-m", text, "-o", d + "/o", golden("tiny-dpt") + "/frames"}, d), 1, "model");
+}
+
+TEST_CASE("cli: frame errors") {
+  const std::string d = fresh_dir("frames");
+  const std::string model = gguf("tiny-dpt");
+  const std::string f0 = golden("tiny-dpt") + "/frames/frame_000.png";
+
+  // A frame that does not exist (checked before the model is loaded).
+  check_error(run_edge({"-m", model, "-o", d + "/o", f0, d + "/ghost_frame.png"}, d), 1,
+              "ghost_frame.png");
+  // An empty folder.
+  const std::string empty = d + "/empty";
+  mkdir(empty.c_str(), 0777);
+  {
+    std::ofstream f(empty + "/notes.txt");
+    f << "not an image";
+  }
+  check_error(run_edge({"-m", model, "-o", d + "/o", empty}, d), 1, "no frames");
+  // A folder among files.
+  check_error(run_edge({"-m", model, "-o", d + "/o", f0, empty}, d), 1, "folder");
+
+  REQUIRE_MESSAGE(exists(model), "run convert_golden_models first");
+  // Random bytes named .png.
+  const std::string junk = d + "/x.png";
+  {
+    std::ofstream f(junk, std::ios::binary);
+    uint32_t s = 12345;
+    for (int i = 0; i < 3000; i++) {
+      s = s * 1664525u + 1013904223u;
+      f.put(char(s >> 24));
+    }
+  }
+  check_error(run_edge({"-m", model, "-o", d + "/o1", junk}, d), 1, "x.png");
+  check_error(run_edge({"-m", model, "-o", d + "/o2", f0, junk}, d), 1, "x.png");
+
+  // A frame of another aspect ratio than the first (64x64 vs 80x48), written by our encoder.
+  const std::string square = d + "/square.png";
+  {
+    std::vector<uint8_t> px(64 * 64 * 3);
+    for (size_t i = 0; i < px.size(); i++) px[i] = uint8_t(i * 7);
+    std::string err;
+    REQUIRE(mut3r::png_write_rgb8(square, px.data(), 64, 64, &err) == Status::ok);
+  }
+  check_error(run_edge({"-m", model, "-o", d + "/o3", f0, square}, d), 1, "square.png");
+  {
+    // The run stopped at frame 1: points.ply still is a valid file with frame 0's points.
+    const std::string ply = read_text(d + "/o3/points.ply");
+    const size_t he = ply.find("end_header\n");
+    const size_t ev = ply.find("element vertex ");
+    REQUIRE(he != std::string::npos);
+    REQUIRE(ev != std::string::npos);
+    const unsigned long long n = strtoull(ply.c_str() + ev + 15, nullptr, 10);
+    CHECK(n > 0);
+    CHECK(ply.size() == he + 11 + 15 * n);
+    CHECK(exists(d + "/o3/depth/000000.png"));
+    CHECK(!exists(d + "/o3/depth/000001.png"));
+  }
+
+  // --size that is not a multiple of the patch size.
+  check_error(run_edge({"-m", model, "-o", d + "/o4", "--size", "17x3", f0}, d), 2, "16");
+  check_error(run_edge({"-m", model, "-o", d + "/o4", "--size", "17x3", f0}, d), 2, "--size");
+  // --size that the frames do not preprocess to: names the frame.
+  check_error(run_edge({"-m", model, "-o", d + "/o5", "--size", "64x48", f0}, d), 1, "frame_000.png");
+  // Gated blocks beyond the model's decoder depth (4).
+  check_error(run_edge({"-m", model, "-o", d + "/o6", "--gate-layers", "0:9", f0}, d), 2,
+              "--gate-layers");
+}
+
+TEST_CASE("cli: unwritable output folder") {
+  const std::string d = fresh_dir("unwritable");
+  const std::string file = d + "/a_file";
+  {
+    std::ofstream f(file);
+    f << "x";
+  }
+  REQUIRE_MESSAGE(exists(gguf("tiny-dpt")), "run convert_golden_models first");
+  // A folder below a regular file cannot be created (whoever runs the test).
+  check_error(run_edge({"-m", gguf("tiny-dpt"), "-o", file + "/out", golden("tiny-dpt") + "/frames"}, d),
+              1, "a_file");
+}
+
+// ---- golden runs (need the engine) ---------------------------------------------------------
+
+TEST_CASE("cli: golden run tiny-dpt, plain CUT3R") {
+  check_golden_run("tiny-dpt", "out", {"--no-gate"}, "tiny-dpt");
+}
+
+TEST_CASE("cli: golden run tiny-linear, plain CUT3R") {
+  check_golden_run("tiny-linear", "out", {"--no-gate"}, "tiny-linear");
+}
+
+TEST_CASE("cli: golden run tiny-dpt, MUT3R gating (default: two-pass)") {
+  check_golden_run("tiny-dpt", "mut3r/default", {}, "tiny-dpt-gate-default");
+}
+
+TEST_CASE("cli: golden run tiny-dpt, MUT3R gating streaming") {
+  check_golden_run("tiny-dpt", "mut3r/streaming", {"--gate-mode", "streaming"},
+                   "tiny-dpt-gate-streaming");
+}
+
+TEST_CASE("cli: golden run tiny-dpt, MUT3R gating beta 2, layers 0:2") {
+  check_golden_run("tiny-dpt", "mut3r/beta2-layers0-2",
+                   {"--beta", "2", "--gate-layers", "0:2"}, "tiny-dpt-gate-beta2");
+}
+
+TEST_CASE("cli: golden run tiny-dpt, MUT3R self gate only") {
+  check_golden_run("tiny-dpt", "mut3r/self-only", {"--gates", "self"}, "tiny-dpt-gate-self");
+}
+
+TEST_CASE("cli: folder listing: image extensions in any case, byte-wise name order") {
+  REQUIRE_MESSAGE(exists(gguf("tiny-dpt")), "run convert_golden_models first");
+  const std::string d = fresh_dir("listing");
+  const std::string in = d + "/in";
+  mkdir(in.c_str(), 0777);
+  const std::string f = golden("tiny-dpt") + "/frames/frame_00";
+  // Decoding goes by content, so a PNG named .jpg is fine.
+  copy_file(f + "0.png", in + "/b.PNG", 1 << 24);
+  copy_file(f + "1.png", in + "/a.jpg", 1 << 24);
+  copy_file(f + "2.png", in + "/B.jpeg", 1 << 24);
+  copy_file(f + "3.png", in + "/c.Bmp.png", 1 << 24);
+  copy_file(f + "4.png", in + "/notes.txt", 1 << 24);
+  copy_file(f + "5.png", in + "/png", 1 << 24);
+  mkdir((in + "/sub.png").c_str(), 0777);  // a folder is not a frame
+  Run r = run_edge({"-m", gguf("tiny-dpt"), "-o", d + "/out", "--no-gate", in}, d);
+  REQUIRE_MESSAGE(r.code == 0, describe(r));
+  const char* order[4] = {"frame 1/4 B.jpeg", "frame 2/4 a.jpg", "frame 3/4 b.PNG",
+                          "frame 4/4 c.Bmp.png"};
+  size_t pos = 0;
+  for (const char* line : order) {
+    size_t p = r.err.find(line, pos);
+    CHECK_MESSAGE(p != std::string::npos, line << " in: " << r.err);
+    if (p != std::string::npos) pos = p;
+  }
+  CHECK(exists(d + "/out/depth/000003.png"));
+  CHECK(!exists(d + "/out/depth/000004.png"));
+}
+
+TEST_CASE("cli: explicit frame list, --size, --quiet, nested new output folder") {
+  const std::string model = "tiny-dpt";
+  REQUIRE_MESSAGE(exists(gguf(model)), "run convert_golden_models first");
+  const std::string d = fresh_dir("explicit");
+  const std::string outdir = d + "/a/b/c";
+  std::vector<std::string> args = {"-m", gguf(model), "-o", outdir, "--size", "80x48", "--quiet", "--no-gate",
+                                   "--threads", "1", "--conf-thr=1.0", "--npy"};
+  for (int t = 0; t < 6; t++) args.push_back(golden(model) + "/frames/frame_" + idx3(t) + ".png");
+  Run r = run_edge(args, d);
+  REQUIRE_MESSAGE(r.exited, describe(r));
+  REQUIRE_MESSAGE(r.code == 0, describe(r));
+  CHECK(r.err.empty());
+  CHECK(r.out.empty());
+  for (int t = 0; t < 6; t++) {
+    CHECK(exists(outdir + "/depth/" + idx6(t) + ".png"));
+    CHECK(exists(outdir + "/depth/" + idx6(t) + ".npy"));
+    CHECK(exists(outdir + "/conf/" + idx6(t) + ".npy"));
+    mut3r::NpyArray own = load_npy(outdir + "/" + idx3(t) + "_pts3d_in_other_view.npy");
+    mut3r::NpyArray ref = load_npy(golden(model) + "/out/" + idx3(t) + "_pts3d_in_other_view.npy");
+    REQUIRE(own.shape == ref.shape);
+    CHECK(max_diff(own.data, ref.data) <= 2e-4f * max_abs(ref.data));
+  }
+  // conf >= 1 everywhere, so a threshold of 1.0 keeps every pixel of every frame.
+  const std::string ply = read_text(outdir + "/points.ply");
+  const size_t ev = ply.find("element vertex ");
+  REQUIRE(ev != std::string::npos);
+  CHECK(strtoull(ply.c_str() + ev + 15, nullptr, 10) == 6ull * 80 * 48);
+}

@@ -29,6 +29,13 @@ Status png_write_gray16(const std::string& path, const uint16_t* pixels, int wid
 Status png_write_rgb8(const std::string& path, const uint8_t* rgb, int width, int height,
                       std::string* err = nullptr);
 
+// --- MUT3R motion map as a colour image ---
+// g [grid_h, grid_w] in [0, 1] -> RGB8 [grid_h * scale, grid_w * scale], each patch a
+// scale x scale block (nearest upsampling). Fixed colour scale, clamped to [0, 1]:
+// 0 black, 0.25 purple (87,16,110), 0.5 red (188,55,84), 0.75 orange (249,142,9),
+// 1 light yellow (252,255,164), linear in between.
+void motion_heatmap_rgb8(const float* g, int grid_w, int grid_h, int scale, uint8_t* rgb);
+
 // --- camera trajectory, TUM format: "t tx ty tz qx qy qz qw" per line ---
 // pose7 is CUT3R's [tx ty tz qw qx qy qz].
 std::string tum_line(double t, const float pose7[7]);

@@ -89,6 +89,16 @@ struct StreamOptions {
   void* tap_user = nullptr;
 };
 
+// Wall time of one frame's stages, in milliseconds.
+struct StageTimes {
+  double encoder_ms = 0;    // patch embedding + encoder
+  double retriever_ms = 0;  // pose retriever read + memory write
+  double probe_ms = 0;      // MUT3R two-pass probe (decoder only)
+  double decoder_ms = 0;    // the decoder pass that feeds the heads
+  double heads_ms = 0;      // pose, world conditioning, dense heads, post-processing
+  double total_ms() const { return encoder_ms + retriever_ms + probe_ms + decoder_ms + heads_ms; }
+};
+
 // One frame's outputs: views into the stream's arena, valid until the next step()/reset().
 struct FrameOutputs {
   int width = 0, height = 0;             // H x W pixels
@@ -102,6 +112,7 @@ struct FrameOutputs {
   float camera_c2w[16] = {};                   // row-major 4x4
   const float* motion = nullptr;  // [grid_h, grid_w] MUT3R score g that gated this frame (0: not gated)
   bool gated = false;             // whether this frame was gated
+  StageTimes timing;
   int frame_index = 0;
 };
 

@@ -1,0 +1,153 @@
+/* mut3r C API: the C++ engine (mut3r/mut3r.h) behind opaque handles, for firmware and FFI.
+ *
+ *   mut3r_model* model = NULL;
+ *   if (mut3r_model_load("cut3r.gguf", &model) != MUT3R_OK)
+ *     fprintf(stderr, "%s\n", mut3r_last_error());
+ *   mut3r_stream_options opt;
+ *   mut3r_stream_options_init(&opt);
+ *   opt.width = 512; opt.height = 384;
+ *   mut3r_stream* stream = NULL;
+ *   mut3r_stream_create(model, &opt, &stream);   -- plans the arena: the only allocation
+ *   mut3r_frame out;
+ *   mut3r_stream_step(stream, image_chw, &out);  -- no heap allocation per frame
+ *   ...
+ *   mut3r_stream_free(stream);
+ *   mut3r_model_free(model);
+ *
+ * Conventions:
+ *  - Every function returning int returns a status code (MUT3R_OK = 0, the values of
+ *    mut3r::Status). On failure, mut3r_last_error() gives a message for the calling thread.
+ *  - A null handle or output pointer gives MUT3R_INVALID_ARGUMENT, never a crash. The
+ *    *_free functions accept NULL.
+ *  - No C++ exception crosses this interface; an allocation failure is MUT3R_OUT_OF_MEMORY.
+ *  - A model must outlive every stream created from it; the model is read-only once loaded.
+ *    A stream must not be used by two threads at the same time.
+ *
+ * The header is plain C (C89 declarations plus <stddef.h>); it compiles as C and as C++.
+ */
+#ifndef MUT3R_MUT3R_C_H
+#define MUT3R_MUT3R_C_H
+
+#include <stddef.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* Status codes (same values as mut3r::Status). */
+#define MUT3R_OK 0
+#define MUT3R_INVALID_ARGUMENT 1 /* a bad option, size or pointer from the caller */
+#define MUT3R_IO_ERROR 2         /* a file could not be opened, read or written */
+#define MUT3R_FORMAT_ERROR 3     /* a file is not what it claims (corrupt, truncated) */
+#define MUT3R_MODEL_MISMATCH 4   /* a tensor is missing, unknown or of the wrong shape */
+#define MUT3R_OUT_OF_MEMORY 5    /* an allocation failed or a caller's arena is too small */
+#define MUT3R_UNSUPPORTED 6      /* a valid input this build cannot handle */
+
+/* MUT3R gating modes (mut3r::GateMode). */
+#define MUT3R_GATE_TWO_PASS 0  /* ungated probe pass, then the gated pass (exact; default) */
+#define MUT3R_GATE_STREAMING 1 /* one pass: frame t is gated with frame t-1's score */
+
+/* Head types (mut3r::HeadType). */
+#define MUT3R_HEAD_LINEAR 0
+#define MUT3R_HEAD_DPT 1
+
+typedef struct mut3r_model mut3r_model;   /* immutable weights */
+typedef struct mut3r_stream mut3r_stream; /* one recurrent sequence: state + arena */
+
+/* Architecture numbers of a loaded model (see mut3r/model_config.h). */
+typedef struct mut3r_model_config {
+  int patch_size;  /* input sizes must be multiples of this (16) */
+  int train_size;  /* the constructor's img_size: the default preprocessing long side */
+  int head_type;   /* MUT3R_HEAD_LINEAR or MUT3R_HEAD_DPT */
+  int enc_dim, enc_depth, enc_heads;
+  int dec_dim, dec_depth, dec_heads;
+  int state_heads;
+  int state_size; /* state tokens */
+  int mem_size;   /* pose memory slots */
+  int mem_dim;
+  size_t weight_bytes; /* bytes of the weight data */
+} mut3r_model_config;
+
+typedef struct mut3r_stream_options {
+  int width;   /* fixed input size in pixels, multiples of the patch size */
+  int height;
+  int threads; /* 0: default thread count */
+  /* Optional caller-owned arena, aligned to 64 bytes; NULL: the stream allocates one at
+     create. Size it with mut3r_stream_plan_arena_bytes. */
+  void* arena;
+  size_t arena_size;
+  /* MUT3R motion gating (see mut3r::GateOptions). mut3r_stream_options_init sets gating on
+     with the defaults below; a zeroed struct means plain CUT3R. */
+  int gate;              /* 1: gated (default), 0: plain CUT3R; the fields below then unused */
+  int gate_mode;         /* MUT3R_GATE_TWO_PASS (default) or MUT3R_GATE_STREAMING */
+  float gate_beta;       /* gate sharpness, >= 0 (default 1); 0 disables the effect */
+  float gate_tau;        /* sigmoid temperature of the score (default 1) */
+  int gate_layer_begin;  /* gated decoder blocks [begin, end) (default 0 and -1 = depth/2) */
+  int gate_layer_end;
+  int gate_agg_begin;    /* blocks whose self-attention feeds the score (0, -1 = depth) */
+  int gate_agg_end;
+  int gate_self;         /* which attentions are gated (default 1, 1, 1) */
+  int gate_state;
+  int gate_img;
+  /* Optional [grid_h * grid_w] score used instead of the probe's for every frame; must stay
+     valid while the stream lives. NULL: computed (default). */
+  const float* gate_score_override;
+} mut3r_stream_options;
+
+/* One frame's outputs. The arrays point into the stream's arena and stay valid until the
+   next mut3r_stream_step / mut3r_stream_reset / mut3r_stream_free on that stream. */
+typedef struct mut3r_frame {
+  int width, height;                /* H x W pixels */
+  int grid_w, grid_h;               /* patch grid */
+  const float* pts3d_in_self_view;  /* [H, W, 3] points in this frame's camera */
+  const float* conf_self;           /* [H, W] confidence (>= 1) of the above */
+  const float* pts3d_in_other_view; /* [H, W, 3] points in the world (frame 0) frame */
+  const float* conf;                /* [H, W] */
+  const float* rgb;                 /* [H, W, 3] predicted colour in [-1, 1] */
+  float camera_pose[7];             /* tx ty tz qw qx qy qz, camera-to-world */
+  float camera_c2w[16];             /* row-major 4x4 camera-to-world */
+  const float* motion;              /* [grid_h, grid_w] motion score g that gated this frame;
+                                       0 (or NULL) when not gated */
+  int gated;                        /* 1 if this frame was gated */
+  int frame_index;                  /* 0 for the first frame after create / reset */
+} mut3r_frame;
+
+/* Human-readable name of a status code ("ok", "I/O error", ...); never NULL. */
+const char* mut3r_status_string(int status);
+
+/* Message of the last failed call on this thread ("" if the last call succeeded).
+   Valid until the next mut3r_* call on this thread. Never NULL. */
+const char* mut3r_last_error(void);
+
+/* Loads a GGUF file (mapped read-only). On failure *out is set to NULL. */
+int mut3r_model_load(const char* path, mut3r_model** out);
+/* Uses a caller-owned GGUF blob in place: it must stay valid until mut3r_model_free. */
+int mut3r_model_load_memory(const void* data, size_t size, mut3r_model** out);
+void mut3r_model_free(mut3r_model* model);
+/* Fills *info with the architecture numbers of a loaded model. */
+int mut3r_model_info(const mut3r_model* model, mut3r_model_config* info);
+
+/* Fills the defaults: sizes 0, threads 0, no arena, MUT3R gating on with its defaults. */
+void mut3r_stream_options_init(mut3r_stream_options* opt);
+
+/* Arena bytes a stream with these options needs. */
+int mut3r_stream_plan_arena_bytes(const mut3r_model* model, const mut3r_stream_options* opt,
+                                  size_t* bytes);
+/* Creates a stream (the only allocation, unless opt->arena is given). On failure *out = NULL. */
+int mut3r_stream_create(const mut3r_model* model, const mut3r_stream_options* opt,
+                        mut3r_stream** out);
+/* Runs one frame. image_chw: normalised [3, H, W] float in [-1, 1] (CUT3R preprocessing). */
+int mut3r_stream_step(mut3r_stream* stream, const float* image_chw, mut3r_frame* out);
+/* Restarts the sequence: the next step is frame 0 again. */
+int mut3r_stream_reset(mut3r_stream* stream);
+/* Arena bytes in use by the stream. */
+int mut3r_stream_arena_bytes(const mut3r_stream* stream, size_t* bytes);
+/* Frames run since create / reset. */
+int mut3r_stream_frames_done(const mut3r_stream* stream, int* frames);
+void mut3r_stream_free(mut3r_stream* stream);
+
+#ifdef __cplusplus
+} /* extern "C" */
+#endif
+
+#endif /* MUT3R_MUT3R_C_H */

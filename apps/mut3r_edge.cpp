@@ -361,83 +361,6 @@ std::vector<Frame> list_frames(const std::vector<std::string>& inputs) {
 
 // Writes points.ply while the frames run: the header's vertex count is patched at the end.
 // The header has a fixed length whatever the count (a padding comment absorbs the digits).
-class PlyStream {
- public:
-  // A run stopped by an error still leaves a valid file with the frames done so far.
-  ~PlyStream() {
-    if (f_) {
-      try {
-        std::string ignored;
-        finish(&ignored);
-      } catch (...) {
-        if (f_) fclose(f_);
-      }
-    }
-  }
-  bool open(const std::string& path, std::string* why) {
-    path_ = path;
-    f_ = fopen(path.c_str(), "wb");
-    if (!f_) {
-      *why = "cannot write " + path + ": " + strerror(errno);
-      return false;
-    }
-    std::string h = header(0);
-    if (fwrite(h.data(), 1, h.size(), f_) != h.size()) {
-      *why = "write failed: " + path;
-      return false;
-    }
-    return true;
-  }
-  bool append(const uint8_t* records, size_t n) {
-    if (n && fwrite(records, 15, n, f_) != n) return false;
-    count_ += n;
-    return true;
-  }
-  bool finish(std::string* why) {
-    std::string h = header(count_);
-    bool ok = fflush(f_) == 0 && fseek(f_, 0, SEEK_SET) == 0 &&
-              fwrite(h.data(), 1, h.size(), f_) == h.size() && fflush(f_) == 0;
-    ok = fclose(f_) == 0 && ok;
-    f_ = nullptr;
-    if (!ok) *why = "write failed: " + path_;
-    return ok;
-  }
-  uint64_t count() const { return count_; }
-
-  // One vertex: x y z float32 little-endian, r g b.
-  static void pack(uint8_t* p, const float xyz[3], const uint8_t rgb[3]) {
-    for (int c = 0; c < 3; c++) {
-      uint32_t u;
-      memcpy(&u, &xyz[c], 4);
-      p[4 * c] = uint8_t(u);
-      p[4 * c + 1] = uint8_t(u >> 8);
-      p[4 * c + 2] = uint8_t(u >> 16);
-      p[4 * c + 3] = uint8_t(u >> 24);
-    }
-    p[12] = rgb[0];
-    p[13] = rgb[1];
-    p[14] = rgb[2];
-  }
-
- private:
-  static std::string header(uint64_t n) {
-    std::string count = std::to_string(n);
-    return "ply\n"
-           "format binary_little_endian 1.0\n"
-           "comment mut3r_edge world points" + std::string(21 - count.size(), ' ') + "\n"
-           "element vertex " + count + "\n"
-           "property float x\n"
-           "property float y\n"
-           "property float z\n"
-           "property uchar red\n"
-           "property uchar green\n"
-           "property uchar blue\n"
-           "end_header\n";
-  }
-  std::string path_;
-  FILE* f_ = nullptr;
-  uint64_t count_ = 0;
-};
 
 // ---- timing --------------------------------------------------------------------------------
 
@@ -550,8 +473,8 @@ int run(const Options& o) {
   if (!make_dirs(o.outdir, &why) || !make_dirs(depth_dir, &why) || !make_dirs(conf_dir, &why) ||
       (gated && !make_dirs(motion_dir, &why)))
     run_error("cannot create output folder: " + why);
-  PlyStream ply;
-  if (!ply.open(join(o.outdir, "points.ply"), &why)) run_error(why);
+  mut3r::PlyWriter ply;  // a run stopped by an error still leaves a valid file
+  if (ply.open(join(o.outdir, "points.ply"), &why) != mut3r::Status::ok) run_error(why);
   const std::string traj_path = join(o.outdir, "trajectory.txt");
   FILE* traj = fopen(traj_path.c_str(), "w");
   if (!traj) run_error("cannot write " + traj_path + ": " + strerror(errno));
@@ -578,7 +501,8 @@ int run(const Options& o) {
   std::vector<float> chw(3 * HW);
   std::vector<float> depth(HW);
   std::vector<uint16_t> depth16(HW);
-  std::vector<uint8_t> records(15 * HW);
+  std::vector<float> world_xyz(3 * HW);
+  std::vector<uint8_t> world_rgb(3 * HW);
   const int gw = W / patch, gh = H / patch;
   const size_t n_patches = size_t(gw) * size_t(gh);
   const std::vector<float> no_motion(n_patches, 0.0f);  // frames that were not gated
@@ -640,15 +564,18 @@ int run(const Options& o) {
       depth[i] = z;
       depth16[i] = depth_mm(z);
       if (!(C[i] > o.conf_thr)) continue;
-      float xw[3];
+      float* xw = &world_xyz[3 * n_pts];
       for (int r = 0; r < 3; r++)
         xw[r] = c2w[4 * r] * x + c2w[4 * r + 1] * y + c2w[4 * r + 2] * z + c2w[4 * r + 3];
       if (!std::isfinite(xw[0]) || !std::isfinite(xw[1]) || !std::isfinite(xw[2])) continue;
-      const uint8_t rgb[3] = {to_u8(chw[i]), to_u8(chw[HW + i]), to_u8(chw[2 * HW + i])};
-      PlyStream::pack(&records[15 * n_pts], xw, rgb);
+      uint8_t* rgb = &world_rgb[3 * n_pts];
+      rgb[0] = to_u8(chw[i]);
+      rgb[1] = to_u8(chw[HW + i]);
+      rgb[2] = to_u8(chw[2 * HW + i]);
       n_pts++;
     }
-    if (!ply.append(records.data(), n_pts)) run_error("write failed: points.ply");
+    if (ply.append(world_xyz.data(), world_rgb.data(), n_pts, &why) != mut3r::Status::ok)
+      run_error(why);
 
     std::string e2;
     if (mut3r::png_write_gray16(frame_file(depth_dir, "%06d.png", t), depth16.data(), W, H, &e2) !=
@@ -694,7 +621,7 @@ int run(const Options& o) {
               total);
   }
 
-  if (!ply.finish(&why)) run_error(why);
+  if (ply.finish(&why) != mut3r::Status::ok) run_error(why);
   bool traj_ok = fflush(traj) == 0 && !ferror(traj);
   traj_ok = fclose(traj) == 0 && traj_ok;
   traj = nullptr;

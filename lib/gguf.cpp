@@ -2,7 +2,6 @@
 #include "gguf.h"
 
 #include <fcntl.h>
-#include <sys/mman.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -330,49 +329,24 @@ int64_t GgufTensor::numel() const {
   return n;
 }
 
-GgufFile::~GgufFile() {
-  if (mapping_) munmap(mapping_, size_);
-}
+GgufFile::~GgufFile() = default;
 
 Status GgufFile::open(const std::string& path, std::string* err) {
-  if (mapping_) munmap(mapping_, size_);
-  mapping_ = nullptr;
+  map_.close();
   base_ = nullptr;
   size_ = 0;
   kv_.clear();
   tensors_.clear();
   index_.clear();
-  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
-  if (fd < 0) {
-    set_err(err, "cannot open '" + path + "': " + std::strerror(errno));
-    return Status::io_error;
-  }
-  struct stat st;
-  if (fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
-    ::close(fd);
-    set_err(err, "'" + path + "' is not a regular file");
-    return Status::io_error;
-  }
-  if (st.st_size == 0) {
-    ::close(fd);
-    set_err(err, "'" + path + "' is empty: not a GGUF file");
-    return Status::format_error;
-  }
-  void* m = mmap(nullptr, size_t(st.st_size), PROT_READ, MAP_PRIVATE, fd, 0);
-  ::close(fd);
-  if (m == MAP_FAILED) {
-    set_err(err, "cannot map '" + path + "': " + std::strerror(errno));
-    return Status::io_error;
-  }
-  mapping_ = m;
-  base_ = static_cast<const uint8_t*>(m);
-  size_ = size_t(st.st_size);
+  const Status ms = map_.open(path, "GGUF file", err);
+  if (ms != Status::ok) return ms;
+  base_ = map_.data();
+  size_ = map_.size();
   std::string e;
   const Status s = parse(&e);
   if (s != Status::ok) {
     set_err(err, path + ": " + e);
-    munmap(mapping_, size_);
-    mapping_ = nullptr;
+    map_.close();
     base_ = nullptr;
     size_ = 0;
     kv_.clear();
@@ -383,8 +357,7 @@ Status GgufFile::open(const std::string& path, std::string* err) {
 }
 
 Status GgufFile::open_memory(const void* data, size_t size, std::string* err) {
-  if (mapping_) munmap(mapping_, size_);
-  mapping_ = nullptr;
+  map_.close();
   kv_.clear();
   tensors_.clear();
   index_.clear();

@@ -10,6 +10,7 @@
 #include <string>
 #include <vector>
 
+#include "mapped_file.h"
 #include "mut3r/model_config.h"
 #include "mut3r/status.h"
 
@@ -65,7 +66,7 @@ class GgufFile {
   Status parse(std::string* err);
   const uint8_t* base_ = nullptr;
   size_t size_ = 0;
-  void* mapping_ = nullptr;  // non-null when we own an mmap
+  MappedFile map_;  // open when we own a mapping
   std::map<std::string, GgufValue> kv_;
   std::vector<GgufTensor> tensors_;
   std::map<std::string, size_t> index_;

@@ -206,35 +206,60 @@ void append_num(std::string* s, const char* fmt, double v) {
 
 // ---- PLY -----------------------------------------------------------------------------------
 
-Status ply_write(const std::string& path, const float* xyz, const uint8_t* rgb, size_t n_points,
-                 std::string* err) {
-  if (n_points > 0 && (!xyz || !rgb))
-    return fail(err, Status::invalid_argument, "ply: null point or colour array for " + path);
+namespace {
+
+// Fixed length whatever the count (the comment line absorbs the digits), so that the header
+// can be rewritten in place once the count is known.
+std::string ply_header(uint64_t n) {
+  const std::string count = std::to_string(n);
+  return "ply\n"
+         "format binary_little_endian 1.0\n"
+         "comment mut3r points" + std::string(21 - count.size(), ' ') + "\n"
+         "element vertex " + count + "\n"
+         "property float x\n"
+         "property float y\n"
+         "property float z\n"
+         "property uchar red\n"
+         "property uchar green\n"
+         "property uchar blue\n"
+         "end_header\n";
+}
+
+constexpr size_t kPlyRecord = 15;  // 3 x float32 little-endian + 3 x uint8
+constexpr size_t kPlyBatch = 4096;
+
+}  // namespace
+
+PlyWriter::~PlyWriter() {
+  if (file_) finish(nullptr);
+}
+
+Status PlyWriter::open(const std::string& path, std::string* err) {
+  if (file_) finish(nullptr);
+  path_ = path;
+  count_ = 0;
   std::string why;
-  FilePtr f(open_write(path, &why));
+  FILE* f = open_write(path, &why);
   if (!f) return fail(err, Status::io_error, why);
-  std::string h =
-      "ply\n"
-      "format binary_little_endian 1.0\n"
-      "element vertex " + std::to_string(n_points) + "\n"
-      "property float x\n"
-      "property float y\n"
-      "property float z\n"
-      "property uchar red\n"
-      "property uchar green\n"
-      "property uchar blue\n"
-      "end_header\n";
+  file_ = f;
+  buf_.resize(kPlyBatch * kPlyRecord);
+  const std::string h = ply_header(0);
   errno = 0;
-  if (fwrite(h.data(), 1, h.size(), f.get()) != h.size())
+  if (fwrite(h.data(), 1, h.size(), f) != h.size())
     return fail(err, Status::io_error, "write failed: " + path + errno_text());
-  // 15 bytes per vertex, written in little-endian whatever the host order, in batches.
-  const size_t batch = 4096;
-  uint8_t buf[batch * 15];
-  for (size_t i0 = 0; i0 < n_points; i0 += batch) {
-    const size_t n = n_points - i0 < batch ? n_points - i0 : batch;
-    uint8_t* p = buf;
-    for (size_t i = i0; i < i0 + n; i++) {
-      for (int c = 0; c < 3; c++) {
+  return Status::ok;
+}
+
+Status PlyWriter::append(const float* xyz, const uint8_t* rgb, size_t n, std::string* err) {
+  FILE* f = static_cast<FILE*>(file_);
+  if (!f) return fail(err, Status::invalid_argument, "ply: writer is not open");
+  if (n > 0 && (!xyz || !rgb))
+    return fail(err, Status::invalid_argument, "ply: null point or colour array for " + path_);
+  for (size_t i0 = 0; i0 < n; i0 += kPlyBatch) {
+    const size_t m = n - i0 < kPlyBatch ? n - i0 : kPlyBatch;
+    uint8_t* p = buf_.data();
+    for (size_t i = i0; i < i0 + m; i++) {
+      for (int c = 0; c < 3; c++) {  // little-endian whatever the host order
         uint32_t u;
         memcpy(&u, &xyz[3 * i + c], 4);
         p[0] = uint8_t(u);
@@ -248,10 +273,36 @@ Status ply_write(const std::string& path, const float* xyz, const uint8_t* rgb, 
       p[2] = rgb[3 * i + 2];
       p += 3;
     }
-    if (fwrite(buf, 1, n * 15, f.get()) != n * 15)
-      return fail(err, Status::io_error, "write failed: " + path + errno_text());
+    errno = 0;
+    if (fwrite(buf_.data(), 1, m * kPlyRecord, f) != m * kPlyRecord)
+      return fail(err, Status::io_error, "write failed: " + path_ + errno_text());
+    count_ += m;
   }
-  return finish_file(&f, path, err);
+  return Status::ok;
+}
+
+Status PlyWriter::finish(std::string* err) {
+  FILE* f = static_cast<FILE*>(file_);
+  if (!f) return Status::ok;
+  file_ = nullptr;
+  const std::string h = ply_header(count_);
+  errno = 0;
+  bool ok = fflush(f) == 0 && fseek(f, 0, SEEK_SET) == 0 &&
+            fwrite(h.data(), 1, h.size(), f) == h.size() && fflush(f) == 0;
+  ok = fclose(f) == 0 && ok;
+  if (!ok) return fail(err, Status::io_error, "write failed: " + path_ + errno_text());
+  return Status::ok;
+}
+
+Status ply_write(const std::string& path, const float* xyz, const uint8_t* rgb, size_t n_points,
+                 std::string* err) {
+  if (n_points > 0 && (!xyz || !rgb))
+    return fail(err, Status::invalid_argument, "ply: null point or colour array for " + path);
+  PlyWriter w;
+  Status s = w.open(path, err);
+  if (s == Status::ok) s = w.append(xyz, rgb, n_points, err);
+  if (s == Status::ok) s = w.finish(err);
+  return s;
 }
 
 // ---- PNG -----------------------------------------------------------------------------------

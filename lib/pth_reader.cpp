@@ -1,10 +1,6 @@
 // torch.save zip archives and the pickle subset they use. See pth_reader.h.
 #include "pth_reader.h"
 
-#include <fcntl.h>
-#include <sys/mman.h>
-#include <sys/stat.h>
-#include <unistd.h>
 
 #include <algorithm>
 #include <cerrno>
@@ -925,8 +921,7 @@ Status zip_read_directory(const uint8_t* p, size_t n, std::vector<ZipEntry>* ent
 PthCheckpoint::~PthCheckpoint() { reset(); }
 
 void PthCheckpoint::reset() {
-  if (mapping_) munmap(mapping_, size_);
-  mapping_ = nullptr;
+  map_.close();
   base_ = nullptr;
   size_ = 0;
   tensors.clear();
@@ -942,31 +937,10 @@ void PthCheckpoint::reset() {
 
 Status PthCheckpoint::open(const std::string& path, std::string* err) {
   reset();
-  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
-  if (fd < 0) {
-    set_err(err, "cannot open '" + path + "': " + std::strerror(errno));
-    return Status::io_error;
-  }
-  struct stat st;
-  if (fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
-    ::close(fd);
-    set_err(err, "'" + path + "' is not a regular file");
-    return Status::io_error;
-  }
-  if (st.st_size == 0) {
-    ::close(fd);
-    set_err(err, "'" + path + "' is empty");
-    return Status::format_error;
-  }
-  void* m = mmap(nullptr, size_t(st.st_size), PROT_READ, MAP_PRIVATE, fd, 0);
-  ::close(fd);
-  if (m == MAP_FAILED) {
-    set_err(err, "cannot map '" + path + "': " + std::strerror(errno));
-    return Status::io_error;
-  }
-  mapping_ = m;
-  base_ = static_cast<const uint8_t*>(m);
-  size_ = size_t(st.st_size);
+  const Status ms = map_.open(path, "checkpoint", err);
+  if (ms != Status::ok) return ms;
+  base_ = map_.data();
+  size_ = map_.size();
   std::string e;
   const Status s = parse(&e);
   if (s != Status::ok) {

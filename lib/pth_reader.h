@@ -17,6 +17,7 @@
 #include <string>
 #include <vector>
 
+#include "mapped_file.h"
 #include "mut3r/status.h"
 
 namespace mut3r {
@@ -91,7 +92,7 @@ class PthCheckpoint {
   void reset();
   const uint8_t* base_ = nullptr;
   size_t size_ = 0;
-  void* mapping_ = nullptr;  // non-null when we own an mmap
+  MappedFile map_;  // open when we own a mapping
   std::vector<PthStorage> storages_;
   std::map<std::string, size_t> index_;
   std::string constructor_, args_type_, prefix_;

@@ -318,6 +318,7 @@ TEST_CASE("ply: header and binary layout") {
   const std::string header =
       "ply\n"
       "format binary_little_endian 1.0\n"
+      "comment mut3r points                    \n"
       "element vertex 3\n"
       "property float x\n"
       "property float y\n"
@@ -348,7 +349,8 @@ TEST_CASE("ply: header and binary layout") {
   std::vector<uint8_t> bigc(3 * 10000, 7);
   REQUIRE(mut3r::ply_write(out_dir() + "/big.ply", big.data(), bigc.data(), 10000, &err) ==
           Status::ok);
-  CHECK(read_bytes(out_dir() + "/big.ply").size() == header.size() + 4 + 10000 * 15);  // "10000"
+  // The header has a fixed length whatever the count.
+  CHECK(read_bytes(out_dir() + "/big.ply").size() == header.size() + 10000 * 15);
   // Errors.
   err.clear();
   CHECK(mut3r::ply_write(p, nullptr, rgb, 3, &err) == Status::invalid_argument);
@@ -356,6 +358,30 @@ TEST_CASE("ply: header and binary layout") {
   err.clear();
   CHECK(mut3r::ply_write(out_dir() + "/no/such/dir/p.ply", xyz, rgb, 3, &err) == Status::io_error);
   CHECK(err.find("no/such/dir") != std::string::npos);
+}
+
+TEST_CASE("PlyWriter: streamed appends; a writer dropped before finish leaves a valid file") {
+  const std::string p = out_dir() + "/stream.ply";
+  const float xyz[9] = {1, 2, 3, 4, 5, 6, 7, 8, 9};
+  const uint8_t rgb[9] = {9, 8, 7, 6, 5, 4, 3, 2, 1};
+  std::string err;
+  {
+    mut3r::PlyWriter w;
+    REQUIRE(w.open(p, &err) == Status::ok);
+    REQUIRE(w.append(xyz, rgb, 2, &err) == Status::ok);
+    REQUIRE(w.append(xyz + 6, rgb + 6, 1, &err) == Status::ok);
+    CHECK(w.count() == 3);
+  }  // no finish(): the destructor writes the count
+  mut3r::PlyWriter one;
+  REQUIRE(one.open(out_dir() + "/one.ply", &err) == Status::ok);
+  REQUIRE(one.append(xyz, rgb, 3, &err) == Status::ok);
+  REQUIRE(one.finish(&err) == Status::ok);
+  CHECK(read_bytes(p) == read_bytes(out_dir() + "/one.ply"));
+  const auto b = read_bytes(p);
+  const std::string text(b.begin(), b.end());
+  CHECK(text.find("element vertex 3\n") != std::string::npos);
+  mut3r::PlyWriter closed;
+  CHECK(closed.append(xyz, rgb, 1, &err) == Status::invalid_argument);
 }
 
 TEST_CASE("tum_line: CUT3R [t q(wxyz)] to TUM [t q(xyzw)]") {

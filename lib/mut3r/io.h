@@ -23,6 +23,29 @@ Status npy_write(const std::string& path, const float* data, const std::vector<i
 Status ply_write(const std::string& path, const float* xyz, const uint8_t* rgb, size_t n_points,
                  std::string* err = nullptr);
 
+// Streams points to a PLY file whose vertex count is filled in by finish(). The header has a
+// fixed length, so a writer destroyed before finish() (e.g. a run stopped by an error) still
+// leaves a valid file holding the points appended so far.
+class PlyWriter {
+ public:
+  PlyWriter() = default;
+  ~PlyWriter();
+  PlyWriter(const PlyWriter&) = delete;
+  PlyWriter& operator=(const PlyWriter&) = delete;
+
+  Status open(const std::string& path, std::string* err = nullptr);
+  // xyz: n * 3 floats, rgb: n * 3 bytes.
+  Status append(const float* xyz, const uint8_t* rgb, size_t n, std::string* err = nullptr);
+  Status finish(std::string* err = nullptr);
+  uint64_t count() const { return count_; }
+
+ private:
+  std::string path_;
+  void* file_ = nullptr;  // FILE*
+  uint64_t count_ = 0;
+  std::vector<uint8_t> buf_;
+};
+
 // --- PNG (uncompressed-deflate encoder of our own; 16-bit grey and 8-bit RGB) ---
 Status png_write_gray16(const std::string& path, const uint16_t* pixels, int width, int height,
                         std::string* err = nullptr);

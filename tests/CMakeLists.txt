@@ -13,6 +13,9 @@ function(mut3r_test name)
     MUT3R_EDGE_EXE="$<TARGET_FILE:mut3r_edge>" MUT3R_CONVERT_EXE="$<TARGET_FILE:mut3r_convert>")
   add_dependencies(${name} mut3r_edge mut3r_convert)
   add_test(NAME ${name} COMMAND ${name})
+  # Test binaries run two at a time on small CI machines: idle OpenMP threads sleep instead of
+  # spinning (results do not depend on it).
+  set_tests_properties(${name} PROPERTIES ENVIRONMENT "OMP_WAIT_POLICY=PASSIVE")
 endfunction()
 
 # The golden checkpoints are converted once; the tests that need the GGUF files depend on it.
@@ -42,3 +45,6 @@ set_tests_properties(test_cli PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
 mut3r_test(test_gating test_gating.cpp)
 set_tests_properties(test_gating PROPERTIES FIXTURES_REQUIRED golden_gguf)
+
+mut3r_test(test_shapes test_shapes.cpp)
+set_tests_properties(test_shapes PROPERTIES FIXTURES_REQUIRED golden_gguf)

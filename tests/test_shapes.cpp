@@ -1,0 +1,162 @@
+// Input sizes the golden data does not cover: portrait frames, odd patch grids in both
+// directions, a single patch row, long sequences. No reference exists for these, so the test
+// checks what must hold for any input: the plan fits, outputs are finite and in their ranges,
+// the state evolves, reset() restarts the sequence exactly, and the arena is bounded.
+#include <doctest/doctest.h>
+
+#include <cmath>
+#include <string>
+#include <vector>
+
+#include "mut3r/mut3r.h"
+#include "test_util.h"
+
+namespace {
+
+std::vector<float> synthetic_frame(int W, int H, int t) {
+  std::vector<float> img(size_t(3) * W * H);
+  for (int c = 0; c < 3; c++)
+    for (int y = 0; y < H; y++)
+      for (int x = 0; x < W; x++) {
+        const float v = std::sin(0.17f * x + 0.11f * y * (c + 1) + 0.5f * t) * 0.8f;
+        img[(size_t(c) * H + y) * W + x] = v;
+      }
+  return img;
+}
+
+struct Summary {
+  std::vector<float> pts, pose;
+};
+
+Summary run_frames(const mut3r::Model& model, int W, int H, bool gated, int frames,
+                   mut3r::Stream* stream_out = nullptr) {
+  mut3r::StreamOptions opt;
+  opt.width = W;
+  opt.height = H;
+  opt.gate.enabled = gated;
+  mut3r::Stream local;
+  mut3r::Stream& stream = stream_out ? *stream_out : local;
+  std::string err;
+  REQUIRE_MESSAGE(stream.create(model, opt, &err) == mut3r::Status::ok, err);
+  Summary first;
+  std::vector<float> prev_pose;
+  for (int t = 0; t < frames; t++) {
+    CAPTURE(t);
+    const auto img = synthetic_frame(W, H, t);
+    mut3r::FrameOutputs out;
+    REQUIRE_MESSAGE(stream.step(img.data(), &out, &err) == mut3r::Status::ok, err);
+    REQUIRE(out.width == W);
+    REQUIRE(out.height == H);
+    REQUIRE(out.grid_w == W / 16);
+    REQUIRE(out.grid_h == H / 16);
+    const size_t HW = size_t(W) * H;
+    bool finite = true, conf_ok = true, rgb_ok = true;
+    for (size_t i = 0; i < HW; i++) {
+      for (int c = 0; c < 3; c++) {
+        finite = finite && std::isfinite(out.pts3d_in_self_view[3 * i + c]) &&
+                 std::isfinite(out.pts3d_in_other_view[3 * i + c]);
+        rgb_ok = rgb_ok && out.rgb[3 * i + c] >= -1.0f && out.rgb[3 * i + c] <= 1.0f;
+      }
+      conf_ok = conf_ok && out.conf_self[i] >= 1.0f && out.conf[i] >= 1.0f;
+    }
+    CHECK(finite);
+    CHECK(conf_ok);
+    CHECK(rgb_ok);
+    const float qn = std::sqrt(out.camera_pose[3] * out.camera_pose[3] + out.camera_pose[4] * out.camera_pose[4] +
+                               out.camera_pose[5] * out.camera_pose[5] + out.camera_pose[6] * out.camera_pose[6]);
+    CHECK(qn == doctest::Approx(1.0f).epsilon(1e-5));
+    CHECK(out.camera_pose[3] >= 0.0f);
+    CHECK(out.camera_c2w[15] == 1.0f);
+    bool motion_ok = true;
+    for (int i = 0; i < out.grid_w * out.grid_h; i++)
+      motion_ok = motion_ok && out.motion[i] >= 0.0f && out.motion[i] < 1.0f && (gated || out.motion[i] == 0.0f);
+    CHECK(motion_ok);
+    std::vector<float> pose(out.camera_pose, out.camera_pose + 7);
+    if (t > 0) CHECK(pose != prev_pose);  // the recurrent state moves the pose
+    prev_pose = pose;
+    if (t == 0) {
+      first.pts.assign(out.pts3d_in_self_view, out.pts3d_in_self_view + 3 * HW);
+      first.pose = pose;
+    }
+  }
+  return first;
+}
+
+mut3r::Model& load(const char* name) {
+  static mut3r::Model linear, dpt;
+  mut3r::Model& m = std::string(name) == "tiny-linear" ? linear : dpt;
+  if (!m.loaded()) {
+    std::string err;
+    REQUIRE_MESSAGE(m.load(test::out_dir() + "/" + name + ".gguf", &err) == mut3r::Status::ok, err);
+  }
+  return m;
+}
+
+}  // namespace
+
+TEST_CASE("shapes: portrait, odd grids, one patch row, long sequences; reset restarts exactly") {
+  struct Case { const char* model; int W, H; };
+  for (Case c : {Case{"tiny-dpt", 48, 80}, Case{"tiny-dpt", 112, 48}, Case{"tiny-dpt", 80, 16},
+                 Case{"tiny-dpt", 16, 16}, Case{"tiny-linear", 48, 96}, Case{"tiny-linear", 112, 80}}) {
+    CAPTURE(c.model); CAPTURE(c.W); CAPTURE(c.H);
+    for (int gated = 0; gated < 2; gated++) {
+      CAPTURE(gated);
+      mut3r::Stream stream;
+      const Summary s1 = run_frames(load(c.model), c.W, c.H, gated != 0, 4, &stream);
+      // reset(): frame 0 of a new sequence gives frame 0's outputs again, bit for bit.
+      stream.reset();
+      const auto img = synthetic_frame(c.W, c.H, 0);
+      mut3r::FrameOutputs out;
+      REQUIRE(stream.step(img.data(), &out) == mut3r::Status::ok);
+      CHECK(std::vector<float>(out.camera_pose, out.camera_pose + 7) == s1.pose);
+      CHECK(std::vector<float>(out.pts3d_in_self_view, out.pts3d_in_self_view + s1.pts.size()) == s1.pts);
+    }
+  }
+}
+
+TEST_CASE("shapes: invalid sizes and a too small caller arena are refused") {
+  mut3r::Model& m = load("tiny-dpt");
+  std::string err;
+  for (auto wh : {std::pair<int, int>{0, 48}, {80, 0}, {81, 48}, {80, 40}, {-16, 48}, {16384, 16}}) {
+    mut3r::StreamOptions opt;
+    opt.width = wh.first;
+    opt.height = wh.second;
+    mut3r::Stream s;
+    CHECK(s.create(m, opt, &err) == mut3r::Status::invalid_argument);
+    CHECK(!err.empty());
+  }
+  mut3r::StreamOptions opt;
+  opt.width = 80;
+  opt.height = 48;
+  size_t bytes = 0;
+  REQUIRE(mut3r::Stream::plan_arena_bytes(m, opt, &bytes, &err) == mut3r::Status::ok);
+  std::vector<unsigned char> buf(bytes + 64);
+  opt.arena = reinterpret_cast<void*>((reinterpret_cast<uintptr_t>(buf.data()) + 63) / 64 * 64);
+  opt.arena_size = bytes - 64;
+  mut3r::Stream s;
+  CHECK(s.create(m, opt, &err) == mut3r::Status::out_of_memory);
+  CHECK(err.find("needed") != std::string::npos);
+  opt.arena_size = bytes;
+  CHECK(s.create(m, opt, &err) == mut3r::Status::ok);
+  CHECK(s.arena_bytes() == bytes);
+  mut3r::Stream not_created;
+  mut3r::FrameOutputs out;
+  CHECK(not_created.step(nullptr, &out, &err) == mut3r::Status::invalid_argument);
+  CHECK(s.step(nullptr, &out, &err) == mut3r::Status::invalid_argument);
+  mut3r::Model unloaded;
+  CHECK(mut3r::Stream().create(unloaded, opt, &err) == mut3r::Status::invalid_argument);
+}
+
+TEST_CASE("shapes: the arena grows with the input, not with the sequence") {
+  mut3r::Model& m = load("tiny-dpt");
+  size_t small = 0, big = 0;
+  mut3r::StreamOptions opt;
+  opt.width = 80;
+  opt.height = 48;
+  REQUIRE(mut3r::Stream::plan_arena_bytes(m, opt, &small) == mut3r::Status::ok);
+  opt.width = 160;
+  opt.height = 96;
+  REQUIRE(mut3r::Stream::plan_arena_bytes(m, opt, &big) == mut3r::Status::ok);
+  CHECK(big > small);
+  CHECK(big < 8 * small);  // 4x the pixels: roughly linear, never the N^2 attention matrix
+}

@@ -1,86 +1,299 @@
-// Kernel benchmark at CUT3R's shapes: GFLOP/s of linear() and attention(), and the ratio to
-// a naive triple loop measured in the same run. Prints figures only; never a pass/fail.
+// Kernel benchmark at CUT3R's real shapes: linear (f32, f16, Q8_0), fused attention with and
+// without MUT3R gating, the DPT head's convolutions, and the small ops. For each: time (best
+// of the repetitions), GFLOP/s, the fraction of this machine's peak measured in the same run
+// by a register-resident FMA (and int8 dot-product) loop of the same variant, and, when the
+// build found OpenBLAS, the ratio to cblas_sgemm on the same matmul shapes in the same run.
+// Prints figures only; never a pass/fail.
 //
-//   bench_kernels [--quick]
+//   bench_kernels [--quick] [--reps N] [--isa NAME] [--only linear|f16|q8|attention|conv|misc]
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <random>
+#include <string>
 #include <vector>
 
 #include "kernels.h"
+#include "kernels_internal.h"
+
+#ifdef MUT3R_HAVE_CBLAS
+#include <cblas.h>
+extern "C" char* openblas_get_corename(void);
+extern "C" void openblas_set_num_threads(int);
+#endif
 
 namespace k = mut3r::kernels;
 using clk = std::chrono::steady_clock;
 
 namespace {
 
-std::vector<float> randn(size_t n, unsigned seed) {
+std::vector<float> randn(size_t n, unsigned seed, float scale = 1.0f) {
   std::mt19937 r(seed);
-  std::normal_distribution<float> d;
+  std::normal_distribution<float> d(0.0f, scale);
   std::vector<float> v(n);
   for (auto& x : v) x = d(r);
   return v;
 }
 
+int g_reps = 5;
+
 template <class F>
-double best_seconds(F&& f, int reps) {
+double best_seconds(F&& f) {
+  f();  // warm-up (first touch of the outputs, thread start)
   double best = 1e30;
-  for (int i = 0; i < reps; i++) {
-    auto t0 = clk::now();
+  for (int i = 0; i < g_reps; i++) {
+    const auto t0 = clk::now();
     f();
     best = std::min(best, std::chrono::duration<double>(clk::now() - t0).count());
   }
   return best;
 }
 
+double g_peak_f32 = 0, g_peak_int8 = 0;
+
+bool want(const char* only, const char* what) { return !only || std::strcmp(only, what) == 0; }
+
+std::vector<k::BlockQ8_0> to_q8(const std::vector<float>& w) {
+  std::vector<k::BlockQ8_0> q(w.size() / 32);
+  for (size_t b = 0; b < q.size(); b++) {
+    float amax = 0;
+    for (int j = 0; j < 32; j++) amax = std::max(amax, std::fabs(w[b * 32 + j]));
+    q[b].d = k::fp32_to_fp16_bits(amax / 127.0f);
+    const float d = k::fp16_bits_to_fp32(q[b].d), id = d > 0 ? 1.0f / d : 0.0f;
+    for (int j = 0; j < 32; j++) q[b].qs[j] = int8_t(std::lround(w[b * 32 + j] * id));
+  }
+  return q;
+}
+
+struct Lin { int M, K, N; const char* what; };
+
+// The matmuls of the two CUT3R models: 224 (196 patch tokens, 197 with the pose token) and
+// 512x384 (768 patch tokens, 769), encoder width 1024, decoder width 768.
+const Lin kLinear[] = {
+    {196, 1024, 3072, "224 enc qkv"},  {196, 1024, 4096, "224 enc fc1"},
+    {196, 4096, 1024, "224 enc fc2"},  {197, 768, 2304, "224 dec qkv"},
+    {197, 3072, 768, "224 dec fc2"},   {768, 1024, 3072, "512 enc qkv"},
+    {768, 1024, 4096, "512 enc fc1"},  {768, 4096, 1024, "512 enc fc2"},
+    {769, 768, 2304, "512 dec qkv"},   {769, 768, 768, "512 dec proj"},
+    {769, 3072, 768, "512 dec fc2"},   {256, 768, 768, "memory slots"},
+    {1, 1536, 6144, "pose token"},
+};
+
+void bench_linear(const char* only) {
+  if (want(only, "linear")) {
+    std::printf("\nlinear f32 (M x K -> N)                 ms  GFLOP/s  %%peak");
+#ifdef MUT3R_HAVE_CBLAS
+    std::printf("  sgemm GFLOP/s  vs sgemm");
+#endif
+    std::printf("\n");
+    for (const Lin& s : kLinear) {
+      const auto x = randn(size_t(s.M) * s.K, 1), w = randn(size_t(s.N) * s.K, 2, 0.05f), b = randn(size_t(s.N), 3);
+      std::vector<float> y(size_t(s.M) * s.N);
+      const k::Matrix W{k::WeightType::f32, w.data(), s.N, s.K};
+      const double t = best_seconds([&] { k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N); });
+      const double gf = 2.0 * s.M * s.K * s.N / t * 1e-9;
+      char name[64];
+      std::snprintf(name, sizeof name, "%4d x %4d -> %4d %s", s.M, s.K, s.N, s.what);
+      std::printf("%-36s %8.2f %8.1f %5.0f%%", name, t * 1e3, gf, 100.0 * gf / g_peak_f32);
+#ifdef MUT3R_HAVE_CBLAS
+      // Same product and layout: y[M, N] = x[M, K] * W[N, K]^T (+ bias, added in the copy).
+      const double tb = best_seconds([&] {
+        for (int m = 0; m < s.M; m++) std::memcpy(y.data() + size_t(m) * s.N, b.data(), sizeof(float) * s.N);
+        cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, s.M, s.N, s.K, 1.0f, x.data(), s.K, w.data(), s.K,
+                    1.0f, y.data(), s.N);
+      });
+      const double gb = 2.0 * s.M * s.K * s.N / tb * 1e-9;
+      std::printf(" %14.1f %8.2fx", gb, tb / t);
+#endif
+      std::printf("\n");
+    }
+  }
+  if (want(only, "f16")) {
+    std::printf("\nlinear f16 weights (M x K -> N)         ms  GFLOP/s  %%peak\n");
+    for (const Lin& s : kLinear) {
+      if (s.M != 196 && s.M != 768 && s.M != 1) continue;
+      const auto x = randn(size_t(s.M) * s.K, 1), w = randn(size_t(s.N) * s.K, 2, 0.05f);
+      std::vector<uint16_t> wh(w.size());
+      for (size_t i = 0; i < w.size(); i++) wh[i] = k::fp32_to_fp16_bits(w[i]);
+      std::vector<float> y(size_t(s.M) * s.N);
+      const k::Matrix W{k::WeightType::f16, wh.data(), s.N, s.K};
+      const double t = best_seconds([&] { k::linear(x.data(), s.M, s.K, W, nullptr, y.data(), s.N); });
+      const double gf = 2.0 * s.M * s.K * s.N / t * 1e-9;
+      char name[64];
+      std::snprintf(name, sizeof name, "%4d x %4d -> %4d %s", s.M, s.K, s.N, s.what);
+      std::printf("%-36s %8.2f %8.1f %5.0f%%\n", name, t * 1e3, gf, 100.0 * gf / g_peak_f32);
+    }
+  }
+  if (want(only, "q8")) {
+    std::printf("\nlinear Q8_0 (int8 path, incl. quantizing x)  ms   GOP/s  x f32  %%int8 peak\n");
+    for (const Lin& s : kLinear) {
+      const auto x = randn(size_t(s.M) * s.K, 1), w = randn(size_t(s.N) * s.K, 2, 0.05f);
+      const auto wq = to_q8(w);
+      std::vector<float> y(size_t(s.M) * s.N);
+      const k::Matrix W{k::WeightType::q8_0, wq.data(), s.N, s.K};
+      const k::Matrix Wf{k::WeightType::f32, w.data(), s.N, s.K};
+      std::vector<unsigned char> scratch(k::linear_scratch_bytes(s.M, W));
+      const double t = best_seconds([&] {
+        k::linear(x.data(), s.M, s.K, W, nullptr, y.data(), s.N, k::Epilogue::none, scratch.data());
+      });
+      const double tf = best_seconds([&] { k::linear(x.data(), s.M, s.K, Wf, nullptr, y.data(), s.N); });
+      const double go = 2.0 * s.M * s.K * s.N / t * 1e-9;
+      char name[64];
+      std::snprintf(name, sizeof name, "%4d x %4d -> %4d %s", s.M, s.K, s.N, s.what);
+      std::printf("%-40s %8.2f %7.1f %5.2fx %6.0f%%\n", name, t * 1e3, go, tf / t, 100.0 * go / g_peak_int8);
+    }
+  }
+}
+
+void bench_attention(const char* only) {
+  if (!want(only, "attention")) return;
+  std::printf("\nattention (n_q x n_k, heads x d)        ms  GFLOP/s  %%peak   (4 n_q n_k d per head)\n");
+  struct A { int nq, nk, heads, hd; bool gated; const char* what; };
+  const A shapes[] = {
+      {197, 197, 12, 64, false, "224 dec self"}, {197, 197, 16, 64, false, "224 enc self"},
+      {769, 769, 12, 64, false, "512 dec self"}, {769, 769, 12, 64, true, "512 dec self, gated+probe"},
+      {768, 768, 16, 64, false, "512 enc self"}, {768, 768, 16, 48, false, "16 x 48 heads"},
+      {768, 769, 12, 64, false, "512 cross"},    {256, 769, 12, 128, false, "memory, d 128"},
+  };
+  for (const A& a : shapes) {
+    const int C = a.heads * a.hd, n = std::max(a.nq, a.nk);
+    const auto qkv = randn(size_t(n) * 3 * C, 4);
+    std::vector<float> o(size_t(a.nq) * C), psum(size_t(a.nk)), g(static_cast<size_t>(n)), bias(size_t(a.nk)), rs(size_t(a.nq));
+    std::mt19937 rng(9);
+    std::uniform_real_distribution<float> U(0.0f, 0.99f);
+    for (auto& v : g) v = U(rng);
+    for (auto& v : bias) v = std::log(1.0f - U(rng));
+    for (auto& v : rs) v = 1.0f - U(rng);
+    std::vector<float> scratch(k::attention_scratch_floats(a.nq, a.nk, a.heads, a.hd, k::max_threads()));
+    k::AttentionArgs args;
+    args.n_q = a.nq; args.n_k = a.nk; args.n_heads = a.heads; args.head_dim = a.hd;
+    args.q = qkv.data(); args.k = qkv.data() + C; args.v = qkv.data() + 2 * C;
+    args.ldq = args.ldk = args.ldv = 3 * C;
+    args.out = o.data(); args.ldo = C;
+    args.scale = 1.0f / std::sqrt(float(a.hd));
+    args.scratch = scratch.data();
+    if (a.gated) {  // every MUT3R option at once: key bias, pairwise gate, row scale, probe
+      args.key_bias = bias.data();
+      args.pair_g = g.data();
+      args.pair_beta = 1.0f;
+      args.row_scale = rs.data();
+      args.key_prob_sum = psum.data();
+    }
+    const double t = best_seconds([&] { k::attention(args); });
+    const double gf = 4.0 * a.nq * a.nk * a.hd * a.heads / t * 1e-9;
+    char name[80];
+    std::snprintf(name, sizeof name, "%3d x %3d, %2d x %3d %s", a.nq, a.nk, a.heads, a.hd, a.what);
+    std::printf("%-36s %8.2f %8.1f %5.0f%%\n", name, t * 1e3, gf, 100.0 * gf / g_peak_f32);
+  }
+}
+
+void bench_conv(const char* only) {
+  if (!want(only, "conv")) return;
+  std::printf("\nconv2d [Cin -> Cout, k, H x W] (512x384 DPT)   ms  GFLOP/s  %%peak\n");
+  struct Cv { int cin, cout, k, h, w; bool relu_in; const char* what; };
+  const Cv shapes[] = {
+      {256, 256, 3, 96, 128, true, "refinenet 1/4"}, {256, 256, 3, 192, 256, true, "refinenet 1/2"},
+      {256, 128, 3, 192, 256, false, "head.0"},       {128, 128, 3, 384, 512, false, "head.2"},
+      {1024, 256, 3, 24, 32, false, "layer_rn 1/16"}, {1024, 256, 1, 24, 32, false, "1x1 project"},
+      {256, 256, 1, 96, 128, false, "1x1 out_conv"},
+  };
+  for (const Cv& c : shapes) {
+    const auto in = randn(size_t(c.cin) * c.h * c.w, 5), w = randn(size_t(c.cout) * c.cin * c.k * c.k, 6, 0.05f);
+    const auto b = randn(size_t(c.cout), 7);
+    std::vector<float> out(size_t(c.cout) * c.h * c.w);
+    k::Conv2dArgs a;
+    a.in = in.data(); a.c_in = c.cin; a.h_in = c.h; a.w_in = c.w;
+    a.weight = k::Matrix{k::WeightType::f32, w.data(), c.cout, int64_t(c.cin) * c.k * c.k};
+    a.bias = b.data(); a.k = c.k; a.stride = 1; a.pad = c.k / 2;
+    a.out = out.data(); a.c_out = c.cout; a.h_out = c.h; a.w_out = c.w;
+    a.relu_input = c.relu_in;
+    const double t = best_seconds([&] { k::conv2d(a); });
+    const double gf = 2.0 * c.cout * c.cin * c.k * c.k * double(c.h) * c.w / t * 1e-9;
+    char name[80];
+    std::snprintf(name, sizeof name, "%4d -> %3d, %dx%d, %3d x %3d %s", c.cin, c.cout, c.k, c.k, c.h, c.w, c.what);
+    std::printf("%-44s %8.2f %8.1f %5.0f%%\n", name, t * 1e3, gf, 100.0 * gf / g_peak_f32);
+  }
+  std::printf("\nconv_transpose k = s, upsample x2 (align_corners)  ms  GFLOP/s\n");
+  for (int kk : {4, 2}) {
+    const int c = kk == 4 ? 96 : 192, h = 24, w = 32;
+    const auto in = randn(size_t(c) * h * w, 8), wt = randn(size_t(c) * c * kk * kk, 9), b = randn(size_t(c), 10);
+    std::vector<float> out(size_t(c) * h * kk * w * kk);
+    const double t = best_seconds([&] { k::conv_transpose_k_eq_s(in.data(), c, h, w, wt.data(), b.data(), c, kk, out.data()); });
+    std::printf("convT %3d -> %3d k=s=%d from %d x %d             %8.2f %8.1f\n", c, c, kk, h, w, t * 1e3,
+                2.0 * c * c * kk * kk * h * w / t * 1e-9);
+  }
+  {
+    const int C = 256, h = 96, w = 128;
+    const auto in = randn(size_t(C) * h * w, 11);
+    std::vector<float> out(size_t(C) * 4 * h * w);
+    const double t = best_seconds([&] { k::upsample2x_bilinear_ac(in.data(), C, h, w, out.data()); });
+    std::printf("upsample %d ch %d x %d -> %d x %d           %8.2f %8.1f\n", C, h, w, 2 * h, 2 * w, t * 1e3,
+                8.0 * C * 4 * h * w / t * 1e-9);
+  }
+}
+
+void bench_misc(const char* only) {
+  if (!want(only, "misc")) return;
+  std::printf("\nnorm / activations                       ms   GB/s\n");
+  const int rows = 769, C = 1024;
+  const auto x = randn(size_t(rows) * C, 12), w = randn(size_t(C), 13), b = randn(size_t(C), 14);
+  std::vector<float> y(x.size());
+  double t = best_seconds([&] { k::layernorm(x.data(), rows, C, C, w.data(), b.data(), 1e-6f, y.data(), C); });
+  std::printf("layernorm %d x %d                     %8.3f %6.1f\n", rows, C, t * 1e3, 8.0 * rows * C / t * 1e-9);
+  std::vector<float> g = randn(size_t(rows) * 4096, 15);
+  t = best_seconds([&] { k::gelu(g.data(), int64_t(g.size())); });
+  std::printf("gelu (erf) %d x 4096                  %8.3f %6.1f\n", rows, t * 1e3, 8.0 * g.size() / t * 1e-9);
+  std::vector<int32_t> pos(size_t(rows) * 2);
+  for (int r = 0; r < rows; r++) { pos[size_t(2 * r)] = r / 32; pos[size_t(2 * r + 1)] = r % 32; }
+  std::vector<float> qk = randn(size_t(rows) * 3 * C, 16);
+  t = best_seconds([&] { k::rope2d(qk.data(), rows, 3 * C, 16, 64, pos.data(), 100.0f, 1.0f, true); });
+  std::printf("rope2d fp16 quirk %d x 16 x 64            %8.3f %6.1f\n", rows, t * 1e3, 8.0 * rows * C / t * 1e-9);
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
-  const bool quick = argc > 1 && std::strcmp(argv[1], "--quick") == 0;
-  const int reps = quick ? 1 : 3;
-  std::printf("threads: %d\n", k::max_threads());
-  std::printf("%-34s %10s %10s %10s\n", "linear (M x K -> N)", "ms", "GFLOP/s", "vs naive");
-  struct S { int M, K, N; };
-  for (S s : {S{196, 768, 3072}, S{197, 768, 2304}, S{768, 1024, 3072}, S{769, 768, 768}}) {
-    const auto x = randn(size_t(s.M) * s.K, 1), w = randn(size_t(s.N) * s.K, 2), b = randn(size_t(s.N), 3);
-    std::vector<float> y(size_t(s.M) * s.N);
-    k::Matrix W{k::WeightType::f32, w.data(), s.N, s.K};
-    const double t = best_seconds([&] { k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N); }, reps);
-    // Naive baseline on a slice of the rows (scaled), single thread, same run.
-    const int Mn = std::max(1, s.M / 16);
-    const double tn = best_seconds([&] {
-      for (int m = 0; m < Mn; m++)
-        for (int n = 0; n < s.N; n++) {
-          float acc = 0;
-          for (int i = 0; i < s.K; i++) acc += x[size_t(m) * s.K + i] * w[size_t(n) * s.K + i];
-          y[size_t(m) * s.N + n] = acc + b[size_t(n)];
-        }
-    }, 1) * double(s.M) / Mn;
-    const double flop = 2.0 * s.M * s.K * s.N;
-    char name[64];
-    std::snprintf(name, sizeof name, "%d x %d -> %d", s.M, s.K, s.N);
-    std::printf("%-34s %10.2f %10.2f %10.2f\n", name, t * 1e3, flop / t * 1e-9, tn / t);
+  const char* only = nullptr;
+  for (int i = 1; i < argc; i++) {
+    if (std::strcmp(argv[i], "--quick") == 0) g_reps = 1;
+    else if (std::strcmp(argv[i], "--reps") == 0 && i + 1 < argc) g_reps = std::max(1, std::atoi(argv[++i]));
+    else if (std::strcmp(argv[i], "--only") == 0 && i + 1 < argc) only = argv[++i];
+    else if (std::strcmp(argv[i], "--isa") == 0 && i + 1 < argc) {
+      const char* err = nullptr;
+      if (!k::set_isa(argv[++i], &err)) {
+        std::fprintf(stderr, "bench_kernels: %s\n", err);
+        return 2;
+      }
+    } else {
+      std::fprintf(stderr, "usage: bench_kernels [--quick] [--reps N] [--isa NAME] [--only linear|f16|q8|attention|conv|misc]\n");
+      return 2;
+    }
   }
-  std::printf("%-34s %10s %10s\n", "attention (N, heads x d)", "ms", "GFLOP/s");
-  struct A { int n, heads, hd; };
-  for (A a : {A{197, 12, 64}, A{769, 12, 64}, A{768, 16, 48}}) {
-    const int C = a.heads * a.hd;
-    const auto q = randn(size_t(a.n) * C, 4), kk = randn(size_t(a.n) * C, 5), v = randn(size_t(a.n) * C, 6);
-    std::vector<float> o(size_t(a.n) * C);
-    std::vector<float> scratch(k::attention_scratch_floats(a.n, a.n, a.heads, a.hd, k::max_threads()));
-    k::AttentionArgs args;
-    args.n_q = args.n_k = a.n; args.n_heads = a.heads; args.head_dim = a.hd;
-    args.q = q.data(); args.k = kk.data(); args.v = v.data(); args.out = o.data();
-    args.ldq = args.ldk = args.ldv = args.ldo = C;
-    args.scale = 1.0f / std::sqrt(float(a.hd));
-    args.scratch = scratch.data();
-    const double t = best_seconds([&] { k::attention(args); }, reps);
-    const double flop = 4.0 * a.n * a.n * a.hd * a.heads;
-    char name[64];
-    std::snprintf(name, sizeof name, "%d, %d x %d", a.n, a.heads, a.hd);
-    std::printf("%-34s %10.2f %10.2f\n", name, t * 1e3, flop / t * 1e-9);
-  }
+  const int T = k::max_threads();
+  std::printf("variant: %s (int8 path: %s), supported: %s\n", k::isa_name(), k::active_isa().int8_path,
+              k::isa_supported());
+  std::printf("cpu features: %s\n", k::cpu_features());
+  // Warm-up (thread team, clocks), then the best of two measurements of each peak.
+  k::active_isa().peak_f32_gflops(T);
+  g_peak_f32 = std::max(k::active_isa().peak_f32_gflops(T), k::active_isa().peak_f32_gflops(T));
+  g_peak_int8 = std::max(k::active_isa().peak_int8_gops(T), k::active_isa().peak_int8_gops(T));
+  std::printf("threads: %d, measured peak: f32 FMA %.1f GFLOP/s, int8 dot %.1f GOP/s\n", T, g_peak_f32, g_peak_int8);
+#ifdef MUT3R_HAVE_CBLAS
+  openblas_set_num_threads(T);
+  std::printf("OpenBLAS core: %s\n", openblas_get_corename());
+#else
+  std::printf("OpenBLAS: not found at build time (no sgemm comparison)\n");
+#endif
+  bench_linear(only);
+  bench_attention(only);
+  bench_conv(only);
+  bench_misc(only);
+  // Peak again at the end: a busy machine shows up as a drift between the two.
+  const double end_peak = k::active_isa().peak_f32_gflops(T);
+  std::printf("\nmeasured peak at the end: f32 FMA %.1f GFLOP/s%s\n", end_peak,
+              end_peak < 0.9 * g_peak_f32 ? "  (dropped: the machine was busy, figures are low)" : "");
   return 0;
 }

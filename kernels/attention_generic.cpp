@@ -16,12 +16,19 @@ namespace mut3r {
 namespace kernels {
 
 size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int n_threads) {
-  (void)n_q; (void)n_heads; (void)head_dim;
-  // Per thread: one score row and one running per-key probability sum.
-  return size_t(std::max(n_threads, 1)) * size_t(n_k) * 2;
+  (void)n_q; (void)n_heads;
+  const size_t T = size_t(std::max(n_threads, 1));
+  // Reference: per thread one score row and one running per-key probability sum.
+  const size_t generic = T * size_t(n_k) * 2;
+  // Vector variants (blocks of at most 8 queries x 64 keys), per thread: K^T of one head,
+  // the score block, the output block, the block's logits for the probe, padded key bias,
+  // gate and per-key sums, and alignment slack.
+  const size_t nkp = size_t(n_k) + 64, hd = size_t(head_dim);
+  const size_t simd = T * (nkp * hd + 8 * 64 + 8 * hd + 8 * nkp + 3 * nkp + 7 * 16);
+  return std::max(generic, simd);
 }
 
-void attention(const AttentionArgs& a) {
+void attention_generic(const AttentionArgs& a) {
   const int T = max_threads();
   const int nk = a.n_k, hd = a.head_dim;
   float* rows = a.scratch;

@@ -8,7 +8,7 @@
 namespace mut3r {
 namespace kernels {
 
-void conv2d(const Conv2dArgs& a) {
+void conv2d_generic(const Conv2dArgs& a) {
   const int k = a.k, KK = k * k;
   const int64_t HWo = int64_t(a.h_out) * a.w_out;
   const int64_t row_len = int64_t(a.c_in) * KK;
@@ -62,8 +62,8 @@ void conv2d(const Conv2dArgs& a) {
   }
 }
 
-void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float* weight,
-                           const float* bias, int c_out, int k, float* out) {
+void conv_transpose_k_eq_s_generic(const float* in, int c_in, int h, int w, const float* weight,
+                                   const float* bias, int c_out, int k, float* out) {
   const int Ho = h * k, Wo = w * k;
 #pragma omp parallel for schedule(static) num_threads(threads_for(double(c_out) * Ho * Wo * c_in))
   for (int co = 0; co < c_out; co++) {
@@ -83,7 +83,7 @@ void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float*
   }
 }
 
-void upsample2x_bilinear_ac(const float* in, int C, int h, int w, float* out) {
+void upsample2x_bilinear_ac_generic(const float* in, int C, int h, int w, float* out) {
   const int Ho = 2 * h, Wo = 2 * w;
   const float sy = Ho > 1 ? float(h - 1) / float(Ho - 1) : 0.0f;
   const float sx = Wo > 1 ? float(w - 1) / float(Wo - 1) : 0.0f;

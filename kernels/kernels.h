@@ -37,8 +37,15 @@ enum class Epilogue : int {
 
 // y[M, W.rows] = x[M, W.cols] * W^T (+ bias) with the epilogue. bias may be null.
 // x and y must not overlap (except that y is read for Epilogue::residual).
+//
+// f32 and f16 weights (f16 converted on the fly) need no scratch. Q8_0 weights take the int8
+// path (activations quantized on the fly to blocks of 32 int8 with one scale, int8 products,
+// int32 accumulation) when `scratch` holds linear_scratch_bytes(M, W) bytes (64-byte aligned
+// is best, any alignment works); with scratch == nullptr they are dequantized on the fly and
+// multiplied in f32 (slower, no quantization of the activations).
+size_t linear_scratch_bytes(int64_t M, const Matrix& W);
 void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
-            float* y, int64_t ldy, Epilogue ep = Epilogue::none);
+            float* y, int64_t ldy, Epilogue ep = Epilogue::none, void* scratch = nullptr);
 
 // --- attention ----------------------------------------------------------------------------
 
@@ -118,6 +125,28 @@ void upsample2x_bilinear_ac(const float* in, int C, int h, int w, float* out);
 float fp16_round(float x);   // float -> IEEE half (round to nearest even) -> float
 int max_threads();           // threads the kernels use
 void set_threads(int n);     // 0 = OpenMP default
+
+// --- instruction-set variants -------------------------------------------------------------
+//
+// Every entry point above has one implementation per instruction-set variant; the best one
+// this CPU supports is chosen at start-up. Names: "generic" (portable C++), "avx2" (AVX2 +
+// FMA + F16C; int8 products with AVX-VNNI where the CPU has it), "avx512" (AVX-512 F/BW/DQ/VL
+// + VNNI), "neon" (aarch64 ASIMD, or armv7 NEON with VFPv4), "neon-dotprod" (aarch64 with
+// the SDOT instructions). The environment variable MUT3R_ISA=<name> overrides the choice at
+// start-up (an unknown or unsupported name leaves the best variant in place, prints one line
+// on stderr and is reported by isa_override_error()).
+
+const char* isa_name();        // the variant in use
+// The variants this build has and this CPU runs, best last, comma separated ("generic,avx2").
+const char* isa_supported();
+// CPU features the dispatcher looked at, space separated (e.g. "avx2 fma f16c avx512f ...").
+const char* cpu_features();
+// Selects a variant by name ("best" = the default choice). Returns false, leaving the current
+// variant in place, when the name is unknown or this CPU / build lacks it; *error (if given)
+// then points to a static message saying which. Not to be called while kernels run.
+bool set_isa(const char* name, const char** error = nullptr);
+// Message about an ignored MUT3R_ISA value, or nullptr.
+const char* isa_override_error();
 
 }  // namespace kernels
 }  // namespace mut3r

@@ -26,5 +26,86 @@ inline int threads_for(double work) { return work < 32768.0 ? 1 : max_threads();
 // Converts row `r` of W to float (n = W.cols values).
 void weight_row_to_f32(const Matrix& W, int64_t r, float* out);
 
+// --- scalar references (*_generic.cpp) -----------------------------------------------------
+
+void linear_generic(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
+                    float* y, int64_t ldy, Epilogue ep, void* scratch);
+void attention_generic(const AttentionArgs& a);
+void layernorm_generic(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                       const float* b, float eps, float* y, int64_t ldy, const float* mod_scale,
+                       const float* mod_shift);
+void gelu_generic(float* x, int64_t n);
+void silu_generic(const float* x, float* y, int64_t n);
+void rope2d_generic(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim,
+                    const int32_t* pos, float base, float f0, bool fp16_round_io);
+void conv2d_generic(const Conv2dArgs& a);
+void conv_transpose_k_eq_s_generic(const float* in, int c_in, int h, int w, const float* weight,
+                                   const float* bias, int c_out, int k, float* out);
+void upsample2x_bilinear_ac_generic(const float* in, int C, int h, int w, float* out);
+
+// --- Q8_0 activations ------------------------------------------------------------------------
+//
+// The int8 path quantizes each activation row to blocks of 32: d = max|x| / 127,
+// q = round_half_away(x / d) (GGUF's Q8_0 rule), the scale kept as float. Layout in scratch:
+// int8 q[M][Kp] then float d[M][Kp / 32], Kp = K rounded up to 32 (zero padded). Weights are
+// Q8_0 rows of K / 32 blocks (K must be a multiple of 32, as GGUF requires).
+struct Q8Act {
+  int8_t* q = nullptr;
+  float* d = nullptr;
+  int64_t Kp = 0;  // padded row length (multiple of 32)
+};
+size_t q8_act_bytes(int64_t M, int64_t K);
+Q8Act q8_act_view(void* scratch, int64_t M, int64_t K);
+// Scalar quantizer (the reference) and the scalar int8 GEMM: y = epilogue(dot(q_x, q_w)).
+void q8_quantize_rows_generic(const float* x, int64_t M, int64_t ldx, int64_t K, const Q8Act& a);
+void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* bias, float* y,
+                       int64_t ldy, Epilogue ep);
+
+// --- dispatch --------------------------------------------------------------------------------
+
+// One variant's implementations of the entry points.
+struct IsaTable {
+  const char* name;
+  void (*linear)(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
+                 float* y, int64_t ldy, Epilogue ep, void* scratch);
+  void (*attention)(const AttentionArgs& a);
+  void (*conv2d)(const Conv2dArgs& a);
+  void (*layernorm)(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                    const float* b, float eps, float* y, int64_t ldy, const float* mod_scale,
+                    const float* mod_shift);
+  void (*gelu)(float* x, int64_t n);
+  void (*silu)(const float* x, float* y, int64_t n);
+  void (*rope2d)(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim,
+                 const int32_t* pos, float base, float f0, bool fp16_round_io);
+  void (*conv_transpose_k_eq_s)(const float* in, int c_in, int h, int w, const float* weight,
+                                const float* bias, int c_out, int k, float* out);
+  void (*upsample2x_bilinear_ac)(const float* in, int C, int h, int w, float* out);
+  // Name of the int8 dot-product path ("scalar", "avx512-vnni", "avx-vnni", "avx2-maddubs",
+  // "neon-widening", "neon-sdot").
+  const char* int8_path;
+  // Register-resident loops of the variant's widest instructions, for the benchmark's
+  // fraction-of-peak: f32 fused multiply-adds (GFLOP/s, 2 per FMA lane) and the int8 path's
+  // dot-product instruction (GOP/s, 2 per multiply-add), over `threads` threads.
+  double (*peak_f32_gflops)(int threads);
+  double (*peak_int8_gops)(int threads);
+};
+
+const IsaTable& active_isa();
+const IsaTable& isa_table_generic();
+// Defined by the ISA sources this build compiles (see CMakeLists.txt); each returns nullptr
+// when the CPU lacks what the variant needs.
+const IsaTable* isa_table_avx2();
+const IsaTable* isa_table_avx512();
+const IsaTable* isa_table_neon();
+const IsaTable* isa_table_neon_dotprod();
+
+// CPU feature bits the dispatcher detected (x86: cpuid/xgetbv; Linux ARM: getauxval).
+struct CpuFeatures {
+  bool avx2 = false, fma = false, f16c = false, avx512f = false, avx512bw = false,
+       avx512dq = false, avx512vl = false, avx512vnni = false, avxvnni = false;
+  bool neon = false, vfpv4 = false, asimddp = false;
+};
+const CpuFeatures& cpu();
+
 }  // namespace kernels
 }  // namespace mut3r

@@ -63,8 +63,16 @@ inline float dot_weight_row(const float* xr, const Matrix& W, int64_t n) {
   return acc;
 }
 
+}  // namespace
+
 void linear_generic(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
-                    float* y, int64_t ldy, Epilogue ep) {
+                    float* y, int64_t ldy, Epilogue ep, void* scratch) {
+  if (W.type == WeightType::q8_0 && scratch) {
+    const Q8Act a = q8_act_view(scratch, M, W.cols);
+    q8_quantize_rows_generic(x, M, ldx, W.cols, a);
+    q8_linear_generic(a, M, W, bias, y, ldy, ep);
+    return;
+  }
   const int64_t N = W.rows;
 #pragma omp parallel for collapse(2) schedule(static) num_threads(threads_for(double(M) * N * W.cols))
   for (int64_t m = 0; m < M; m++) {
@@ -81,11 +89,75 @@ void linear_generic(const float* x, int64_t M, int64_t ldx, const Matrix& W, con
   }
 }
 
-}  // namespace
+size_t q8_act_bytes(int64_t M, int64_t K) {
+  const int64_t Kp = (K + kQ8Block - 1) / kQ8Block * kQ8Block;
+  // q, then (64-byte aligned) the float scales, plus room to align the start.
+  return size_t(M * Kp + 64 + M * (Kp / kQ8Block) * 4 + 64);
+}
 
-void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias, float* y,
-            int64_t ldy, Epilogue ep) {
-  linear_generic(x, M, ldx, W, bias, y, ldy, ep);
+Q8Act q8_act_view(void* scratch, int64_t M, int64_t K) {
+  Q8Act a;
+  a.Kp = (K + kQ8Block - 1) / kQ8Block * kQ8Block;
+  uintptr_t p = (reinterpret_cast<uintptr_t>(scratch) + 63) & ~uintptr_t(63);
+  a.q = reinterpret_cast<int8_t*>(p);
+  p = (p + uintptr_t(M * a.Kp) + 63) & ~uintptr_t(63);
+  a.d = reinterpret_cast<float*>(p);
+  return a;
+}
+
+size_t linear_scratch_bytes(int64_t M, const Matrix& W) {
+  return W.type == WeightType::q8_0 ? q8_act_bytes(M, W.cols) : 0;
+}
+
+void q8_quantize_rows_generic(const float* x, int64_t M, int64_t ldx, int64_t K, const Q8Act& a) {
+  const int64_t nb = a.Kp / kQ8Block;
+  for (int64_t m = 0; m < M; m++) {
+    const float* xr = x + m * ldx;
+    int8_t* q = a.q + m * a.Kp;
+    for (int64_t b = 0; b < nb; b++) {
+      float amax = 0.0f;
+      for (int j = 0; j < kQ8Block; j++) {
+        const int64_t i = b * kQ8Block + j;
+        if (i < K) amax = std::max(amax, std::fabs(xr[i]));
+      }
+      const float d = amax / 127.0f;
+      const float id = d > 0.0f ? 1.0f / d : 0.0f;
+      for (int j = 0; j < kQ8Block; j++) {
+        const int64_t i = b * kQ8Block + j;
+        // Round half away from zero, in float (the SIMD quantizers do exactly this).
+        const float v = i < K ? xr[i] * id : 0.0f;
+        q[i] = int8_t(int32_t(std::fabs(v) + 0.5f) * (v < 0.0f ? -1 : 1));
+      }
+      a.d[m * nb + b] = d;
+    }
+  }
+}
+
+void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* bias, float* y,
+                       int64_t ldy, Epilogue ep) {
+  const int64_t N = W.rows, nb = W.cols / kQ8Block;
+  const BlockQ8_0* wb = static_cast<const BlockQ8_0*>(W.data);
+#pragma omp parallel for collapse(2) schedule(static) num_threads(threads_for(double(M) * N * W.cols))
+  for (int64_t m = 0; m < M; m++) {
+    for (int64_t n = 0; n < N; n++) {
+      const int8_t* q = a.q + m * a.Kp;
+      const float* d = a.d + m * (a.Kp / kQ8Block);
+      float acc = 0.0f;
+      for (int64_t b = 0; b < nb; b++) {
+        const BlockQ8_0& w = wb[n * nb + b];
+        int32_t s = 0;
+        for (int j = 0; j < kQ8Block; j++) s += int32_t(q[b * kQ8Block + j]) * int32_t(w.qs[j]);
+        acc += float(s) * (d[b] * fp16_bits_to_fp32(w.d));
+      }
+      if (bias) acc += bias[n];
+      float* yr = y + m * ldy;
+      switch (ep) {
+        case Epilogue::none: yr[n] = acc; break;
+        case Epilogue::gelu: yr[n] = gelu_erf(acc); break;
+        case Epilogue::residual: yr[n] += acc; break;
+      }
+    }
+  }
 }
 
 }  // namespace kernels

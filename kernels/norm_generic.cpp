@@ -7,9 +7,9 @@
 namespace mut3r {
 namespace kernels {
 
-void layernorm(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
-               const float* b, float eps, float* y, int64_t ldy, const float* mod_scale,
-               const float* mod_shift) {
+void layernorm_generic(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                       const float* b, float eps, float* y, int64_t ldy, const float* mod_scale,
+                       const float* mod_shift) {
 #pragma omp parallel for schedule(static) num_threads(threads_for(double(rows) * C * 4))
   for (int64_t r = 0; r < rows; r++) {
     const float* xr = x + r * ldx;
@@ -33,12 +33,12 @@ void layernorm(const float* x, int64_t rows, int64_t ldx, int64_t C, const float
   }
 }
 
-void gelu(float* x, int64_t n) {
+void gelu_generic(float* x, int64_t n) {
 #pragma omp parallel for schedule(static) num_threads(threads_for(double(n) * 16))
   for (int64_t i = 0; i < n; i++) x[i] = 0.5f * x[i] * (1.0f + std::erf(x[i] * 0.70710678118654752440f));
 }
 
-void silu(const float* x, float* y, int64_t n) {
+void silu_generic(const float* x, float* y, int64_t n) {
   for (int64_t i = 0; i < n; i++) y[i] = x[i] / (1.0f + std::exp(-x[i]));
 }
 

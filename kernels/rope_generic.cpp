@@ -7,8 +7,8 @@
 namespace mut3r {
 namespace kernels {
 
-void rope2d(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim, const int32_t* pos,
-            float base, float f0, bool fp16_round_io) {
+void rope2d_generic(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim,
+                    const int32_t* pos, float base, float f0, bool fp16_round_io) {
   const int Q = head_dim / 4;
   // theta_j = f0 / base^(j/Q), computed in float like the reference.
   float theta[64];

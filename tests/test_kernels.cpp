@@ -1,11 +1,20 @@
-// Every kernel against a plain double-precision re-statement of its definition, over edge
-// shapes (M = 1, odd N, K not a multiple of any vector or block width, head dims 8..128).
+// Every kernel against a plain double-precision re-statement of its definition, on every
+// instruction-set variant this CPU runs (each test loops over kernels::isa_supported()), over
+// edge shapes: M = 1 and M <= 4 (dot-product path), M not a multiple of the micro-tile, odd N
+// and N not a multiple of the panel width, K not a multiple of any vector, block or K-block
+// size, head dims 8..128, N and N + 1 tokens. Tolerances are normalised MSE (as ggml's
+// test-backend-ops uses); the int8 path is checked exactly on inputs whose products and scales
+// are exactly representable.
 #include <doctest/doctest.h>
 
 #include <cmath>
 #include <cstdint>
+#include <cstdio>
+#include <cstdlib>
 #include <cstring>
+#include <functional>
 #include <random>
+#include <string>
 #include <vector>
 
 #include "kernels.h"
@@ -35,7 +44,69 @@ double nmse(const float* a, const double* ref, size_t n) {
 
 double gelu_ref(double x) { return 0.5 * x * (1.0 + std::erf(x / std::sqrt(2.0))); }
 
+std::vector<std::string> isas() {
+  std::vector<std::string> out;
+  std::string s = k::isa_supported();
+  size_t p = 0;
+  while (p <= s.size()) {
+    const size_t q = s.find(',', p);
+    const std::string name = s.substr(p, q == std::string::npos ? std::string::npos : q - p);
+    if (!name.empty()) out.push_back(name);
+    if (q == std::string::npos) break;
+    p = q + 1;
+  }
+  return out;
+}
+
+// Runs fn once per supported variant (restoring the variant in use afterwards).
+void for_each_isa(const std::function<void()>& fn) {
+  const std::string before = k::isa_name();
+  for (const std::string& name : isas()) {
+    REQUIRE(k::set_isa(name.c_str()));
+    CAPTURE(name);
+    fn();
+  }
+  REQUIRE(k::set_isa(before.c_str()));
+}
+
 }  // namespace
+
+TEST_CASE("kernel variants: the one chosen, the ones this CPU runs") {
+  std::printf("kernels: variant in use: %s (int8 path: %s)\n", k::isa_name(),
+              k::active_isa().int8_path);
+  std::printf("kernels: variants supported here: %s\n", k::isa_supported());
+  std::printf("kernels: cpu features: %s\n", k::cpu_features());
+  const char* env = std::getenv("MUT3R_ISA");
+  if (env && *env && std::strcmp(env, "best") != 0) {
+    // The override must have taken effect: a CI run per variant tests what it says.
+    CHECK_MESSAGE(std::string(k::isa_name()) == env, "MUT3R_ISA=" << env << " but running "
+                                                          << k::isa_name());
+    CHECK(k::isa_override_error() == nullptr);
+  }
+  CHECK(!isas().empty());
+  CHECK(isas().front() == "generic");
+  // Errors are reported, never a crash, and leave the variant in place.
+  const std::string before = k::isa_name();
+  const char* err = nullptr;
+  CHECK_FALSE(k::set_isa("no-such-isa", &err));
+  REQUIRE(err != nullptr);
+  CHECK(std::string(err).find("unknown") != std::string::npos);
+  CHECK(k::isa_name() == before);
+  const char* foreign =
+#if defined(__x86_64__)
+      "neon";
+#else
+      "avx512";
+#endif
+  err = nullptr;
+  CHECK_FALSE(k::set_isa(foreign, &err));
+  REQUIRE(err != nullptr);
+  CHECK(std::string(err).find("not available") != std::string::npos);
+  CHECK(k::isa_name() == before);
+  CHECK(k::set_isa("best"));
+  CHECK(k::isa_name() == isas().back());
+  CHECK(k::set_isa(before.c_str()));
+}
 
 TEST_CASE("fp16 rounding: round to nearest even, overflow, subnormals") {
   CHECK(k::fp16_round(1.0f) == 1.0f);
@@ -57,53 +128,193 @@ TEST_CASE("fp16 rounding: round to nearest even, overflow, subnormals") {
   }
 }
 
-TEST_CASE("linear: f32 weights, all epilogues, edge shapes") {
-  for (int M : {1, 3, 17}) {
-    for (int K : {1, 7, 33, 64}) {
-      for (int N : {1, 5, 31}) {
-        CAPTURE(M); CAPTURE(K); CAPTURE(N);
-        const auto x = randn(size_t(M) * (K + 2), 1u + M + K);
-        const auto w = randn(size_t(N) * K, 2u + N);
-        const auto b = randn(size_t(N), 3u);
-        k::Matrix W{k::WeightType::f32, w.data(), N, K};
-        for (int ep = 0; ep < 3; ep++) {
-          std::vector<float> y(size_t(M) * (N + 1), 0.5f);
-          std::vector<double> ref(y.size());
-          for (int m = 0; m < M; m++)
-            for (int n = 0; n <= N; n++) {
-              double acc = 0;
-              if (n < N) {
-                for (int i = 0; i < K; i++) acc += double(x[size_t(m) * (K + 2) + i]) * w[size_t(n) * K + i];
-                acc += b[size_t(n)];
-                if (ep == 1) acc = gelu_ref(acc);
-                if (ep == 2) acc += 0.5;
-              } else {
-                acc = 0.5;  // padding column untouched
-              }
-              ref[size_t(m) * (N + 1) + n] = acc;
-            }
-          k::linear(x.data(), M, K + 2, W, b.data(), y.data(), N + 1, k::Epilogue(ep));
-          CHECK(nmse(y.data(), ref.data(), y.size()) < 1e-10);
-          for (int m = 0; m < M; m++) CHECK(y[size_t(m) * (N + 1) + N] == 0.5f);
-        }
-      }
+namespace {
+
+// y reference in double; W given as float values (already rounded for f16 / q8 weights).
+std::vector<double> linear_ref(const std::vector<float>& x, int M, int ldx, const std::vector<float>& w,
+                               int N, int K, const float* b, int ldy, int ep, double init) {
+  std::vector<double> ref(size_t(M) * ldy, init);
+  for (int m = 0; m < M; m++)
+    for (int n = 0; n < N; n++) {
+      double acc = 0;
+      for (int i = 0; i < K; i++) acc += double(x[size_t(m) * ldx + i]) * w[size_t(n) * K + i];
+      if (b) acc += b[n];
+      if (ep == 1) acc = gelu_ref(acc);
+      if (ep == 2) acc += init;
+      ref[size_t(m) * ldy + n] = acc;
     }
-  }
+  return ref;
 }
 
-TEST_CASE("linear: f16 weights equal f32 weights holding the same (rounded) values") {
-  const int M = 5, K = 70, N = 9;
-  const auto x = randn(size_t(M) * K, 11);
-  auto w = randn(size_t(N) * K, 12);
-  std::vector<uint16_t> wh(w.size());
-  for (size_t i = 0; i < w.size(); i++) {
-    wh[i] = k::fp32_to_fp16_bits(w[i]);
-    w[i] = k::fp16_bits_to_fp32(wh[i]);
+}  // namespace
+
+TEST_CASE("linear: f32 weights, all epilogues, edge shapes, every variant") {
+  struct S { int M, K, N; };
+  std::vector<S> shapes;
+  for (int M : {1, 2, 3, 4, 5, 7, 13, 17})
+    for (int K : {1, 7, 33, 64, 129})
+      for (int N : {1, 5, 31, 65}) shapes.push_back({M, K, N});
+  // K above every K block (so partial sums carry over blocks), N over several panels.
+  shapes.push_back({19, 1300, 70});
+  shapes.push_back({64, 200, 129});
+  for_each_isa([&] {
+    for (const S& s : shapes) {
+      CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
+      const int ldx = s.K + 3, ldy = s.N + 1;
+      const auto x = randn(size_t(s.M) * ldx, 1u + s.M + s.K);
+      const auto w = randn(size_t(s.N) * s.K, 2u + s.N);
+      const auto b = randn(size_t(s.N), 3u);
+      k::Matrix W{k::WeightType::f32, w.data(), s.N, s.K};
+      for (int ep = 0; ep < 3; ep++) {
+        std::vector<float> y(size_t(s.M) * ldy, 0.5f);
+        const auto ref = linear_ref(x, s.M, ldx, w, s.N, s.K, ep == 1 ? nullptr : b.data(), ldy, ep, 0.5);
+        k::linear(x.data(), s.M, ldx, W, ep == 1 ? nullptr : b.data(), y.data(), ldy, k::Epilogue(ep));
+        CHECK(nmse(y.data(), ref.data(), y.size()) < 1e-10);
+        for (int m = 0; m < s.M; m++) CHECK(y[size_t(m) * ldy + s.N] == 0.5f);  // padding untouched
+      }
+    }
+  });
+}
+
+TEST_CASE("linear: f16 weights (converted on the fly), every variant") {
+  struct S { int M, K, N; };
+  for_each_isa([&] {
+    for (S s : {S{1, 70, 9}, S{3, 16, 4}, S{5, 70, 9}, S{17, 33, 65}, S{30, 1200, 40}}) {
+      CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
+      const auto x = randn(size_t(s.M) * s.K, 11);
+      auto w = randn(size_t(s.N) * s.K, 12);
+      std::vector<uint16_t> wh(w.size());
+      for (size_t i = 0; i < w.size(); i++) {
+        wh[i] = k::fp32_to_fp16_bits(w[i]);
+        w[i] = k::fp16_bits_to_fp32(wh[i]);
+      }
+      const auto b = randn(size_t(s.N), 13);
+      std::vector<float> y(size_t(s.M) * s.N);
+      k::linear(x.data(), s.M, s.K, k::Matrix{k::WeightType::f16, wh.data(), s.N, s.K}, b.data(), y.data(), s.N,
+                k::Epilogue::gelu);
+      const auto ref = linear_ref(x, s.M, s.K, w, s.N, s.K, b.data(), s.N, 1, 0.0);
+      CHECK(nmse(y.data(), ref.data(), y.size()) < 1e-10);
+    }
+  });
+}
+
+namespace {
+
+// Q8_0 weights of w (GGUF rule: d = amax / 127 as fp16, q = round(w / d)); w is overwritten
+// with the dequantized values.
+std::vector<k::BlockQ8_0> quantize_weights(std::vector<float>& w) {
+  std::vector<k::BlockQ8_0> q(w.size() / 32);
+  for (size_t b = 0; b < q.size(); b++) {
+    float amax = 0;
+    for (int j = 0; j < 32; j++) amax = std::max(amax, std::fabs(w[b * 32 + j]));
+    q[b].d = k::fp32_to_fp16_bits(amax / 127.0f);
+    const float d = k::fp16_bits_to_fp32(q[b].d), id = d > 0 ? 1.0f / d : 0.0f;
+    for (int j = 0; j < 32; j++) {
+      q[b].qs[j] = int8_t(std::max(-127l, std::min(127l, std::lround(w[b * 32 + j] * id))));
+      w[b * 32 + j] = d * q[b].qs[j];
+    }
   }
-  std::vector<float> y32(size_t(M) * N), y16(size_t(M) * N);
-  k::linear(x.data(), M, K, k::Matrix{k::WeightType::f32, w.data(), N, K}, nullptr, y32.data(), N);
-  k::linear(x.data(), M, K, k::Matrix{k::WeightType::f16, wh.data(), N, K}, nullptr, y16.data(), N);
-  for (size_t i = 0; i < y32.size(); i++) CHECK(y16[i] == doctest::Approx(y32[i]).epsilon(1e-5));
+  return q;
+}
+
+}  // namespace
+
+TEST_CASE("linear: Q8_0 weights, int8 path exact on representable inputs, every variant") {
+  struct S { int M, K, N; };
+  for_each_isa([&] {
+    for (S s : {S{1, 32, 1}, S{3, 64, 7}, S{5, 96, 33}, S{17, 1056, 49}, S{13, 64, 100}}) {
+      CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
+      // Activations: integers with |x| <= 127 and 127 present in every block (scale 1, exact
+      // quantization); weights: integers times a power of two per block (exact fp16 scale).
+      std::mt19937 rng(7u + s.K);
+      std::uniform_int_distribution<int> U(-127, 127);
+      std::vector<float> x(size_t(s.M) * s.K);
+      for (size_t i = 0; i < x.size(); i++) x[i] = i % 32 == 5 ? 127.0f : float(U(rng));
+      std::vector<k::BlockQ8_0> wq(size_t(s.N) * s.K / 32);
+      std::vector<double> wd(size_t(s.N) * s.K);
+      for (size_t b = 0; b < wq.size(); b++) {
+        const float d = std::ldexp(1.0f, -int(b % 5) - 3);
+        wq[b].d = k::fp32_to_fp16_bits(d);
+        for (int j = 0; j < 32; j++) {
+          wq[b].qs[j] = int8_t(U(rng));
+          wd[b * 32 + j] = double(d) * wq[b].qs[j];
+        }
+      }
+      k::Matrix W{k::WeightType::q8_0, wq.data(), s.N, s.K};
+      std::vector<unsigned char> scratch(k::linear_scratch_bytes(s.M, W) + 1);
+      std::vector<float> y(size_t(s.M) * s.N);
+      // Misaligned scratch on purpose: any alignment works.
+      k::linear(x.data(), s.M, s.K, W, nullptr, y.data(), s.N, k::Epilogue::none, scratch.data() + 1);
+      for (int m = 0; m < s.M; m++)
+        for (int n = 0; n < s.N; n++) {
+          double acc = 0;
+          for (int i = 0; i < s.K; i++) acc += double(x[size_t(m) * s.K + i]) * wd[size_t(n) * s.K + i];
+          REQUIRE(y[size_t(m) * s.N + n] == float(acc));
+        }
+    }
+  });
+}
+
+TEST_CASE("linear: Q8_0 weights on random activations, with and without scratch, every variant") {
+  struct S { int M, K, N; };
+  for_each_isa([&] {
+    for (S s : {S{1, 64, 5}, S{4, 96, 17}, S{7, 1088, 33}, S{33, 256, 65}}) {
+      CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
+      const int ldx = s.K + 8;
+      const auto x = randn(size_t(s.M) * ldx, 21u + s.M);
+      auto w = randn(size_t(s.N) * s.K, 22u + s.N);
+      const auto wq = quantize_weights(w);
+      const auto b = randn(size_t(s.N), 23);
+      k::Matrix W{k::WeightType::q8_0, wq.data(), s.N, s.K};
+      // Reference of the int8 path: activations quantized by the scalar rule, exact products.
+      std::vector<unsigned char> scratch(k::linear_scratch_bytes(s.M, W));
+      const k::Q8Act qa = k::q8_act_view(scratch.data(), s.M, s.K);
+      k::q8_quantize_rows_generic(x.data(), s.M, ldx, s.K, qa);
+      std::vector<float> xq(size_t(s.M) * ldx, 0.0f);
+      for (int m = 0; m < s.M; m++)
+        for (int i = 0; i < s.K; i++)
+          xq[size_t(m) * ldx + i] = qa.q[size_t(m) * qa.Kp + i] * qa.d[size_t(m) * (qa.Kp / 32) + i / 32];
+      for (int ep = 0; ep < 3; ep++) {
+        CAPTURE(ep);
+        std::vector<float> y(size_t(s.M) * s.N, 0.25f), y0(size_t(s.M) * s.N, 0.25f);
+        k::linear(x.data(), s.M, ldx, W, b.data(), y.data(), s.N, k::Epilogue(ep), scratch.data());
+        const auto ref = linear_ref(xq, s.M, ldx, w, s.N, s.K, b.data(), s.N, ep, 0.25);
+        CHECK(nmse(y.data(), ref.data(), y.size()) < 1e-10);
+        // Without scratch: dequantized weights, f32 activations.
+        k::linear(x.data(), s.M, ldx, W, b.data(), y0.data(), s.N, k::Epilogue(ep));
+        const auto ref0 = linear_ref(x, s.M, ldx, w, s.N, s.K, b.data(), s.N, ep, 0.25);
+        CHECK(nmse(y0.data(), ref0.data(), y0.size()) < 1e-10);
+        // And the int8 path stays close to it (activation quantization error only).
+        CHECK(nmse(y.data(), ref0.data(), y.size()) < 2e-2);
+      }
+    }
+  });
+}
+
+TEST_CASE("linear and attention: bitwise deterministic for a fixed thread count") {
+  for_each_isa([&] {
+    const int M = 37, K = 300, N = 70;
+    const auto x = randn(size_t(M) * K, 91), w = randn(size_t(N) * K, 92);
+    k::Matrix W{k::WeightType::f32, w.data(), N, K};
+    std::vector<float> y1(size_t(M) * N), y2(size_t(M) * N);
+    k::linear(x.data(), M, K, W, nullptr, y1.data(), N);
+    k::linear(x.data(), M, K, W, nullptr, y2.data(), N);
+    CHECK(std::memcmp(y1.data(), y2.data(), y1.size() * 4) == 0);
+    const int n = 70, heads = 3, hd = 16, C = heads * hd;
+    const auto qkv = randn(size_t(n) * 3 * C, 93);
+    std::vector<float> o1(size_t(n) * C), o2(size_t(n) * C), p1(size_t(n), 0.0f), p2(size_t(n), 0.0f);
+    std::vector<float> scratch(k::attention_scratch_floats(n, n, heads, hd, k::max_threads()));
+    k::AttentionArgs a;
+    a.n_q = a.n_k = n; a.n_heads = heads; a.head_dim = hd;
+    a.q = qkv.data(); a.k = qkv.data() + C; a.v = qkv.data() + 2 * C;
+    a.ldq = a.ldk = a.ldv = 3 * C; a.ldo = C; a.scale = 0.25f; a.scratch = scratch.data();
+    a.out = o1.data(); a.key_prob_sum = p1.data();
+    k::attention(a);
+    a.out = o2.data(); a.key_prob_sum = p2.data();
+    k::attention(a);
+    CHECK(std::memcmp(o1.data(), o2.data(), o1.size() * 4) == 0);
+    CHECK(std::memcmp(p1.data(), p2.data(), p1.size() * 4) == 0);
+  });
 }
 
 namespace {
@@ -146,94 +357,125 @@ AttnRef attention_ref(const k::AttentionArgs& a) {
 
 }  // namespace
 
-TEST_CASE("attention: head dims, token counts and every gating option") {
+TEST_CASE("attention: head dims 8..128, N and N + 1 tokens, cross, every gating option, every variant") {
   struct Shape { int nq, nk, heads, hd; };
-  for (Shape sh : {Shape{1, 1, 1, 8}, Shape{16, 16, 4, 8}, Shape{7, 16, 2, 16}, Shape{17, 5, 3, 48},
-                   Shape{33, 33, 2, 64}, Shape{4, 9, 1, 128}}) {
-    for (int opt = 0; opt < 6; opt++) {
-      CAPTURE(sh.nq); CAPTURE(sh.nk); CAPTURE(sh.hd); CAPTURE(opt);
-      const int C = sh.heads * sh.hd;
-      const auto q = randn(size_t(sh.nq) * C, 21), kk = randn(size_t(sh.nk) * C, 22), v = randn(size_t(sh.nk) * C, 23);
-      std::vector<float> g(size_t(std::max(sh.nq, sh.nk))), bias(size_t(sh.nk)), rs(size_t(sh.nq));
-      std::mt19937 rng(5);
-      std::uniform_real_distribution<float> U(0.0f, 0.999f);
-      for (auto& x : g) x = U(rng);
-      for (auto& x : bias) x = std::log(std::max(1e-6f, 1.0f - U(rng)));
-      for (auto& x : rs) x = 1.0f - U(rng);
-      k::AttentionArgs a;
-      a.n_q = sh.nq; a.n_k = sh.nk; a.n_heads = sh.heads; a.head_dim = sh.hd;
-      a.q = q.data(); a.ldq = C; a.k = kk.data(); a.ldk = C; a.v = v.data(); a.ldv = C;
-      std::vector<float> out(size_t(sh.nq) * C);
-      a.out = out.data(); a.ldo = C;
-      a.scale = 1.0f / std::sqrt(float(sh.hd));
-      std::vector<float> psum(size_t(sh.nk), 0.0f);
-      if (opt == 1) a.key_bias = bias.data();
-      if (opt == 2 && sh.nq == sh.nk) { a.pair_g = g.data(); a.pair_beta = 1.0f; }
-      if (opt == 3 && sh.nq == sh.nk) { a.pair_g = g.data(); a.pair_beta = 2.0f; }
-      if (opt == 4) a.row_scale = rs.data();
-      if (opt == 5) { a.key_bias = bias.data(); a.row_scale = rs.data(); }
-      a.key_prob_sum = psum.data();
-      std::vector<float> scratch(k::attention_scratch_floats(sh.nq, sh.nk, sh.heads, sh.hd, k::max_threads()));
-      a.scratch = scratch.data();
-      k::attention(a);
-      const AttnRef r = attention_ref(a);
-      CHECK(nmse(out.data(), r.out.data(), out.size()) < 1e-10);
-      CHECK(nmse(psum.data(), r.psum.data(), psum.size()) < 1e-10);
-      double total = 0;
-      for (float p : psum) total += p;
-      CHECK(total == doctest::Approx(double(sh.heads) * sh.nq).epsilon(1e-5));
-    }
-  }
-}
-
-TEST_CASE("layernorm, ModLN, GELU, SiLU") {
-  for (int C : {1, 8, 33, 768}) {
-    CAPTURE(C);
-    const int rows = 5;
-    auto x = randn(size_t(rows) * C, 31, 3.0f);
-    for (int i = 0; i < C; i++) x[size_t(i)] += 10.0f;  // a large mean in row 0
-    const auto w = randn(size_t(C), 32), b = randn(size_t(C), 33), sc = randn(size_t(C), 34), sh = randn(size_t(C), 35);
-    for (int mod = 0; mod < 2; mod++) {
-      std::vector<float> y(x.size());
-      k::layernorm(x.data(), rows, C, C, w.data(), b.data(), 1e-6f, y.data(), C, mod ? sc.data() : nullptr,
-                   mod ? sh.data() : nullptr);
-      std::vector<double> ref(x.size());
-      for (int r = 0; r < rows; r++) {
-        double m = 0, v = 0;
-        for (int c = 0; c < C; c++) m += x[size_t(r) * C + c];
-        m /= C;
-        for (int c = 0; c < C; c++) v += (x[size_t(r) * C + c] - m) * (x[size_t(r) * C + c] - m);
-        v /= C;
-        for (int c = 0; c < C; c++) {
-          double o = (x[size_t(r) * C + c] - m) / std::sqrt(v + 1e-6) * w[size_t(c)] + b[size_t(c)];
-          if (mod) o = o * (1.0 + sc[size_t(c)]) + sh[size_t(c)];
-          ref[size_t(r) * C + c] = o;
+  const Shape shapes[] = {{1, 1, 1, 8},   {16, 16, 4, 8},  {7, 16, 2, 16}, {17, 5, 3, 48},
+                          {33, 33, 2, 64}, {4, 9, 1, 128}, {64, 64, 2, 16}, {65, 65, 2, 48},
+                          {20, 97, 1, 64}, {97, 97, 1, 128}, {1, 70, 3, 64}, {13, 1, 2, 32}};
+  for_each_isa([&] {
+    for (Shape sh : shapes) {
+      for (int opt = 0; opt < 7; opt++) {
+        CAPTURE(sh.nq); CAPTURE(sh.nk); CAPTURE(sh.heads); CAPTURE(sh.hd); CAPTURE(opt);
+        const int C = sh.heads * sh.hd;
+        // q, k, v as column slices of one fused buffer (leading dimension 3C), like the engine.
+        const int n = std::max(sh.nq, sh.nk);
+        const auto qkv = randn(size_t(n) * 3 * C, 21u + sh.hd + sh.nk);
+        std::vector<float> g(static_cast<size_t>(n)), bias(size_t(sh.nk)), rs(size_t(sh.nq));
+        std::mt19937 rng(5);
+        std::uniform_real_distribution<float> U(0.0f, 0.999f);
+        for (auto& x : g) x = U(rng);
+        for (auto& x : bias) x = std::log(std::max(1e-6f, 1.0f - U(rng)));
+        for (auto& x : rs) x = 1.0f - U(rng);
+        k::AttentionArgs a;
+        a.n_q = sh.nq; a.n_k = sh.nk; a.n_heads = sh.heads; a.head_dim = sh.hd;
+        a.q = qkv.data(); a.ldq = 3 * C; a.k = qkv.data() + C; a.ldk = 3 * C; a.v = qkv.data() + 2 * C; a.ldv = 3 * C;
+        std::vector<float> out(size_t(sh.nq) * (C + 2), 7.0f);
+        a.out = out.data(); a.ldo = C + 2;
+        a.scale = 1.0f / std::sqrt(float(sh.hd));
+        std::vector<float> psum(size_t(sh.nk), 0.5f);
+        const bool self = sh.nq == sh.nk;
+        if (opt == 1) a.key_bias = bias.data();
+        if (opt == 2 && self) { a.pair_g = g.data(); a.pair_beta = 1.0f; }
+        if (opt == 3 && self) { a.pair_g = g.data(); a.pair_beta = 2.0f; }
+        if (opt == 4) a.row_scale = rs.data();
+        if (opt == 5) { a.key_bias = bias.data(); a.row_scale = rs.data(); if (self) a.pair_g = g.data(); }
+        if (opt != 6) a.key_prob_sum = psum.data();  // opt 6: the plain path, no probe
+        std::vector<float> scratch(k::attention_scratch_floats(sh.nq, sh.nk, sh.heads, sh.hd, k::max_threads()));
+        a.scratch = scratch.data();
+        k::attention(a);
+        const AttnRef r = attention_ref(a);
+        std::vector<float> o(size_t(sh.nq) * C);
+        std::vector<double> ro(o.size());
+        for (int q = 0; q < sh.nq; q++)
+          for (int c = 0; c < C; c++) {
+            o[size_t(q) * C + c] = out[size_t(q) * (C + 2) + c];
+            ro[size_t(q) * C + c] = r.out[size_t(q) * (C + 2) + c];
+          }
+        CHECK(nmse(o.data(), ro.data(), o.size()) < 1e-10);
+        for (int q = 0; q < sh.nq; q++) CHECK(out[size_t(q) * (C + 2) + C] == 7.0f);  // padding untouched
+        if (a.key_prob_sum) {
+          for (auto& p : psum) p -= 0.5f;  // it accumulates (+=)
+          CHECK(nmse(psum.data(), r.psum.data(), psum.size()) < 1e-10);
+          double total = 0;
+          for (float p : psum) total += p;
+          CHECK(total == doctest::Approx(double(sh.heads) * sh.nq).epsilon(1e-5));
         }
       }
-      CHECK(nmse(y.data(), ref.data(), y.size()) < 1e-10);
     }
-  }
-  auto x = randn(1001, 36, 4.0f);
-  std::vector<float> y = x;
-  k::gelu(y.data(), int64_t(y.size()));
-  std::vector<float> s(x.size());
-  k::silu(x.data(), s.data(), int64_t(x.size()));
-  for (size_t i = 0; i < x.size(); i++) {
-    CHECK(y[i] == doctest::Approx(gelu_ref(x[i])).epsilon(1e-5).scale(0.1));
-    CHECK(s[i] == doctest::Approx(x[i] / (1.0 + std::exp(-double(x[i])))).epsilon(1e-5).scale(0.1));
-  }
-  CHECK(k::max_threads() >= 1);
+  });
+}
+
+TEST_CASE("layernorm, ModLN, GELU, SiLU, every variant") {
+  for_each_isa([&] {
+    for (int C : {1, 8, 33, 768, 1027}) {
+      CAPTURE(C);
+      const int rows = 5, ld = C + 3;
+      auto x = randn(size_t(rows) * ld, 31, 3.0f);
+      for (int i = 0; i < C; i++) x[size_t(i)] += 10.0f;  // a large mean in row 0
+      const auto w = randn(size_t(C), 32), b = randn(size_t(C), 33), sc = randn(size_t(C), 34), sh = randn(size_t(C), 35);
+      for (int mod = 0; mod < 2; mod++) {
+        std::vector<float> y(size_t(rows) * C);
+        k::layernorm(x.data(), rows, ld, C, w.data(), b.data(), 1e-6f, y.data(), C, mod ? sc.data() : nullptr,
+                     mod ? sh.data() : nullptr);
+        std::vector<double> ref(y.size());
+        for (int r = 0; r < rows; r++) {
+          double m = 0, v = 0;
+          for (int c = 0; c < C; c++) m += x[size_t(r) * ld + c];
+          m /= C;
+          for (int c = 0; c < C; c++) v += (x[size_t(r) * ld + c] - m) * (x[size_t(r) * ld + c] - m);
+          v /= C;
+          for (int c = 0; c < C; c++) {
+            double o = (x[size_t(r) * ld + c] - m) / std::sqrt(v + 1e-6) * w[size_t(c)] + b[size_t(c)];
+            if (mod) o = o * (1.0 + sc[size_t(c)]) + sh[size_t(c)];
+            ref[size_t(r) * C + c] = o;
+          }
+        }
+        CHECK(nmse(y.data(), ref.data(), y.size()) < 1e-10);
+      }
+    }
+    for (int n : {1, 7, 1001, 40000}) {
+      CAPTURE(n);
+      auto x = randn(size_t(n), 36, 4.0f);
+      std::vector<float> y = x;
+      k::gelu(y.data(), int64_t(y.size()));
+      std::vector<float> s(x.size());
+      k::silu(x.data(), s.data(), int64_t(x.size()));
+      std::vector<double> gr(x.size()), sr(x.size());
+      for (size_t i = 0; i < x.size(); i++) {
+        gr[i] = gelu_ref(x[i]);
+        sr[i] = x[i] / (1.0 + std::exp(-double(x[i])));
+        CHECK(y[i] == doctest::Approx(gr[i]).epsilon(1e-5).scale(0.1));
+      }
+      CHECK(nmse(y.data(), gr.data(), y.size()) < 1e-12);
+      CHECK(nmse(s.data(), sr.data(), s.size()) < 1e-12);
+    }
+    CHECK(k::max_threads() >= 1);
+  });
 }
 
 TEST_CASE("rope2d: rotate-half pairs, y then x, negative positions, fp16 rounding") {
-  for (int hd : {8, 16, 48, 64}) {
+  for_each_isa([&] {
+  for (int hd : {8, 16, 48, 64, 128}) {
     CAPTURE(hd);
     const int heads = 3, rows = 6, ld = heads * hd + 5;
     const auto x0 = randn(size_t(rows) * ld, 41);
     std::vector<int32_t> pos = {-1, -1, 0, 0, 0, 3, 2, 1, 27, 11, 5, 0};
     for (int fp16 = 0; fp16 < 2; fp16++) {
-      std::vector<float> x = x0;
+      std::vector<float> x = x0, xg = x0;
       k::rope2d(x.data(), rows, ld, heads, hd, pos.data(), 100.0f, 1.0f, fp16 != 0);
+      // Every variant does the reference's float arithmetic: bit-identical results.
+      k::rope2d_generic(xg.data(), rows, ld, heads, hd, pos.data(), 100.0f, 1.0f, fp16 != 0);
+      CHECK(std::memcmp(x.data(), xg.data(), x.size() * sizeof(float)) == 0);
       const int Q = hd / 4;
       for (int r = 0; r < rows; r++) {
         for (int i = heads * hd; i < ld; i++) CHECK(x[size_t(r) * ld + i] == x0[size_t(r) * ld + i]);
@@ -255,92 +497,102 @@ TEST_CASE("rope2d: rotate-half pairs, y then x, negative positions, fp16 roundin
       }
     }
   }
+  });
 }
 
-TEST_CASE("conv2d: kernel 1/3, stride 1/2, padding, fused ReLU and residual") {
+TEST_CASE("conv2d: kernel 1/3, stride 1/2, padding, fused ReLU and residual, every variant") {
   struct S { int cin, cout, h, w, kk, stride; };
-  for (S s : {S{1, 1, 1, 1, 1, 1}, S{3, 5, 4, 7, 3, 1}, S{4, 2, 5, 5, 3, 2}, S{2, 3, 6, 3, 1, 1}, S{3, 4, 3, 4, 3, 2}}) {
-    CAPTURE(s.cin); CAPTURE(s.h); CAPTURE(s.w); CAPTURE(s.kk); CAPTURE(s.stride);
-    const int pad = s.kk / 2;
-    const int ho = (s.h + 2 * pad - s.kk) / s.stride + 1, wo = (s.w + 2 * pad - s.kk) / s.stride + 1;
-    const auto in = randn(size_t(s.cin) * s.h * s.w, 51);
-    const auto w = randn(size_t(s.cout) * s.cin * s.kk * s.kk, 52);
-    const auto b = randn(size_t(s.cout), 53);
-    const auto res = randn(size_t(s.cout) * ho * wo, 54);
-    for (int variant = 0; variant < 3; variant++) {
-      std::vector<float> out(size_t(s.cout) * ho * wo);
-      k::Conv2dArgs a;
-      a.in = in.data(); a.c_in = s.cin; a.h_in = s.h; a.w_in = s.w;
-      a.weight = k::Matrix{k::WeightType::f32, w.data(), s.cout, int64_t(s.cin) * s.kk * s.kk};
-      a.bias = variant == 2 ? nullptr : b.data();
-      a.k = s.kk; a.stride = s.stride; a.pad = pad;
-      a.out = out.data(); a.c_out = s.cout; a.h_out = ho; a.w_out = wo;
-      a.relu_input = variant == 1;
-      a.relu_output = variant == 2;
-      a.residual = variant == 1 ? res.data() : nullptr;
-      k::conv2d(a);
+  const S shapes[] = {{1, 1, 1, 1, 1, 1},  {3, 5, 4, 7, 3, 1},   {4, 2, 5, 5, 3, 2},  {2, 3, 6, 3, 1, 1},
+                      {3, 4, 3, 4, 3, 2},  {8, 13, 9, 70, 3, 1}, {5, 7, 4, 64, 3, 1}, {16, 19, 6, 33, 1, 1},
+                      {130, 9, 3, 5, 3, 1}, {6, 8, 11, 13, 3, 2},
+                      // wide rows: full panels read straight from the input (indirect path)
+                      {4, 9, 4, 130, 3, 1}, {8, 5, 3, 200, 1, 1}};
+  for_each_isa([&] {
+    for (S s : shapes) {
+      CAPTURE(s.cin); CAPTURE(s.cout); CAPTURE(s.h); CAPTURE(s.w); CAPTURE(s.kk); CAPTURE(s.stride);
+      const int pad = s.kk / 2;
+      const int ho = (s.h + 2 * pad - s.kk) / s.stride + 1, wo = (s.w + 2 * pad - s.kk) / s.stride + 1;
+      const auto in = randn(size_t(s.cin) * s.h * s.w, 51);
+      const auto w = randn(size_t(s.cout) * s.cin * s.kk * s.kk, 52);
+      const auto b = randn(size_t(s.cout), 53);
+      const auto res = randn(size_t(s.cout) * ho * wo, 54);
+      for (int variant = 0; variant < 3; variant++) {
+        std::vector<float> out(size_t(s.cout) * ho * wo);
+        k::Conv2dArgs a;
+        a.in = in.data(); a.c_in = s.cin; a.h_in = s.h; a.w_in = s.w;
+        a.weight = k::Matrix{k::WeightType::f32, w.data(), s.cout, int64_t(s.cin) * s.kk * s.kk};
+        a.bias = variant == 2 ? nullptr : b.data();
+        a.k = s.kk; a.stride = s.stride; a.pad = pad;
+        a.out = out.data(); a.c_out = s.cout; a.h_out = ho; a.w_out = wo;
+        a.relu_input = variant == 1;
+        a.relu_output = variant != 0;
+        a.residual = variant == 1 ? res.data() : nullptr;
+        k::conv2d(a);
+        std::vector<double> ref(out.size());
+        for (int co = 0; co < s.cout; co++)
+          for (int y = 0; y < ho; y++)
+            for (int x = 0; x < wo; x++) {
+              double acc = a.bias ? b[size_t(co)] : 0.0;
+              for (int ci = 0; ci < s.cin; ci++)
+                for (int ky = 0; ky < s.kk; ky++)
+                  for (int kx = 0; kx < s.kk; kx++) {
+                    const int iy = y * s.stride - pad + ky, ix = x * s.stride - pad + kx;
+                    if (iy < 0 || ix < 0 || iy >= s.h || ix >= s.w) continue;
+                    double v = in[(size_t(ci) * s.h + iy) * s.w + ix];
+                    if (a.relu_input) v = std::max(v, 0.0);
+                    acc += v * w[((size_t(co) * s.cin + ci) * s.kk + ky) * s.kk + kx];
+                  }
+              if (a.relu_output) acc = std::max(acc, 0.0);
+              if (a.residual) acc += res[(size_t(co) * ho + y) * wo + x];
+              ref[(size_t(co) * ho + y) * wo + x] = acc;
+            }
+        CHECK(nmse(out.data(), ref.data(), out.size()) < 1e-10);
+      }
+    }
+  });
+}
+
+TEST_CASE("conv_transpose (kernel == stride) and bilinear x2 with align_corners, every variant") {
+  for_each_isa([&] {
+    for (int kk : {2, 4}) {
+      const int cin = 3, cout = 2, h = 3, w = 5;
+      const auto in = randn(size_t(cin) * h * w, 61), wt = randn(size_t(cin) * cout * kk * kk, 62), b = randn(size_t(cout), 63);
+      std::vector<float> out(size_t(cout) * h * kk * w * kk);
+      k::conv_transpose_k_eq_s(in.data(), cin, h, w, wt.data(), b.data(), cout, kk, out.data());
       std::vector<double> ref(out.size());
-      for (int co = 0; co < s.cout; co++)
-        for (int y = 0; y < ho; y++)
-          for (int x = 0; x < wo; x++) {
-            double acc = a.bias ? b[size_t(co)] : 0.0;
-            for (int ci = 0; ci < s.cin; ci++)
-              for (int ky = 0; ky < s.kk; ky++)
-                for (int kx = 0; kx < s.kk; kx++) {
-                  const int iy = y * s.stride - pad + ky, ix = x * s.stride - pad + kx;
-                  if (iy < 0 || ix < 0 || iy >= s.h || ix >= s.w) continue;
-                  double v = in[(size_t(ci) * s.h + iy) * s.w + ix];
-                  if (a.relu_input) v = std::max(v, 0.0);
-                  acc += v * w[((size_t(co) * s.cin + ci) * s.kk + ky) * s.kk + kx];
-                }
-            if (a.relu_output) acc = std::max(acc, 0.0);
-            if (a.residual) acc += res[(size_t(co) * ho + y) * wo + x];
-            ref[(size_t(co) * ho + y) * wo + x] = acc;
-          }
+      for (int co = 0; co < cout; co++)
+        for (int y = 0; y < h; y++)
+          for (int x = 0; x < w; x++)
+            for (int i = 0; i < kk; i++)
+              for (int j = 0; j < kk; j++) {
+                double acc = b[size_t(co)];
+                for (int ci = 0; ci < cin; ci++)
+                  acc += double(in[(size_t(ci) * h + y) * w + x]) * wt[((size_t(ci) * cout + co) * kk + i) * kk + j];
+                ref[(size_t(co) * h * kk + y * kk + i) * w * kk + x * kk + j] = acc;
+              }
       CHECK(nmse(out.data(), ref.data(), out.size()) < 1e-10);
     }
-  }
-}
-
-TEST_CASE("conv_transpose (kernel == stride) and bilinear x2 with align_corners") {
-  for (int kk : {2, 4}) {
-    const int cin = 3, cout = 2, h = 3, w = 5;
-    const auto in = randn(size_t(cin) * h * w, 61), wt = randn(size_t(cin) * cout * kk * kk, 62), b = randn(size_t(cout), 63);
-    std::vector<float> out(size_t(cout) * h * kk * w * kk);
-    k::conv_transpose_k_eq_s(in.data(), cin, h, w, wt.data(), b.data(), cout, kk, out.data());
-    std::vector<double> ref(out.size());
-    for (int co = 0; co < cout; co++)
-      for (int y = 0; y < h; y++)
-        for (int x = 0; x < w; x++)
-          for (int i = 0; i < kk; i++)
-            for (int j = 0; j < kk; j++) {
-              double acc = b[size_t(co)];
-              for (int ci = 0; ci < cin; ci++)
-                acc += double(in[(size_t(ci) * h + y) * w + x]) * wt[((size_t(ci) * cout + co) * kk + i) * kk + j];
-              ref[(size_t(co) * h * kk + y * kk + i) * w * kk + x * kk + j] = acc;
+    for (int h : {1, 2, 3}) {
+      for (int w : {1, 4, 5}) {
+        CAPTURE(h); CAPTURE(w);
+        const int C = 2;
+        const auto in = randn(size_t(C) * h * w, 64);
+        std::vector<float> out(size_t(C) * 4 * h * w);
+        k::upsample2x_bilinear_ac(in.data(), C, h, w, out.data());
+        for (int c = 0; c < C; c++)
+          for (int oy = 0; oy < 2 * h; oy++)
+            for (int ox = 0; ox < 2 * w; ox++) {
+              const double sy = h > 1 ? oy * double(h - 1) / (2 * h - 1) : 0, sx = w > 1 ? ox * double(w - 1) / (2 * w - 1) : 0;
+              const int y0 = int(sy), x0 = int(sx), y1 = std::min(y0 + 1, h - 1), x1 = std::min(x0 + 1, w - 1);
+              const double ly = sy - y0, lx = sx - x0;
+              auto I = [&](int y, int x) { return double(in[(size_t(c) * h + y) * w + x]); };
+              const double ref = (1 - ly) * ((1 - lx) * I(y0, x0) + lx * I(y0, x1)) + ly * ((1 - lx) * I(y1, x0) + lx * I(y1, x1));
+              CHECK(out[(size_t(c) * 2 * h + oy) * 2 * w + ox] == doctest::Approx(ref).epsilon(1e-5).scale(1.0));
             }
-    CHECK(nmse(out.data(), ref.data(), out.size()) < 1e-10);
-  }
-  for (int h : {1, 2, 3}) {
-    for (int w : {1, 4, 5}) {
-      CAPTURE(h); CAPTURE(w);
-      const int C = 2;
-      const auto in = randn(size_t(C) * h * w, 64);
-      std::vector<float> out(size_t(C) * 4 * h * w);
-      k::upsample2x_bilinear_ac(in.data(), C, h, w, out.data());
-      for (int c = 0; c < C; c++)
-        for (int oy = 0; oy < 2 * h; oy++)
-          for (int ox = 0; ox < 2 * w; ox++) {
-            const double sy = h > 1 ? oy * double(h - 1) / (2 * h - 1) : 0, sx = w > 1 ? ox * double(w - 1) / (2 * w - 1) : 0;
-            const int y0 = int(sy), x0 = int(sx), y1 = std::min(y0 + 1, h - 1), x1 = std::min(x0 + 1, w - 1);
-            const double ly = sy - y0, lx = sx - x0;
-            auto I = [&](int y, int x) { return double(in[(size_t(c) * h + y) * w + x]); };
-            const double ref = (1 - ly) * ((1 - lx) * I(y0, x0) + lx * I(y0, x1)) + ly * ((1 - lx) * I(y1, x0) + lx * I(y1, x1));
-            CHECK(out[(size_t(c) * 2 * h + oy) * 2 * w + ox] == doctest::Approx(ref).epsilon(1e-5).scale(1.0));
-          }
-      // Corners are copied exactly (align_corners=True).
-      CHECK(out[0] == in[0]);
-      CHECK(out[size_t(2 * h * 2 * w - 1)] == in[size_t(h * w - 1)]);
+        // Corners are copied exactly (align_corners=True).
+        CHECK(out[0] == in[0]);
+        CHECK(out[size_t(2 * h * 2 * w - 1)] == in[size_t(h * w - 1)]);
+      }
     }
-  }
+  });
 }

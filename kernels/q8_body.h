@@ -1,0 +1,222 @@
+// The int8 path of linear() for Q8_0 weights, templated on a dot-product policy `P` (one per
+// ISA: AVX-512 VNNI, AVX-VNNI, AVX2 maddubs, NEON SDOT, NEON widening multiply). Activations
+// are quantized on the fly to blocks of 32 (Q8Act, kernels_internal.h); weight rows are packed
+// per call into a panel on the stack (NR columns x one K block), 4 consecutive k of a column in
+// one 32-bit lane, which is what the 4-way dot-product instructions consume.
+//
+// Policy `P`:
+//   VI / VF            integer and float vector types, LANES int32 lanes each
+//   MR, NRV, KCB       micro-tile MR rows x NRV vectors (NR = NRV * LANES columns), K block
+//                      in Q8 blocks of 32
+//   OFFSET             activations stored as q + 128 (u8 x s8 instructions); the panel then
+//                      carries -128 * sum(w) per block and column to undo it
+//   quantize_row(x, K, q, d)            one row to Q8 (bit-identical to the scalar rule)
+//   pack_groups(src[rows], bq, ...)     see pack() below
+//   zero(), load(p), bcast(p), prep(a), dot(acc, prepped, b), tofloat(acc), ...
+//
+// Included by an isa_*.cpp after simd_body.h; internal linkage like the f32 body.
+#pragma once
+
+#include <cstdint>
+#include <cstring>
+
+#include "kernels_internal.h"
+
+namespace mut3r {
+namespace kernels {
+namespace {
+
+// Epilogue of the int8 path: the f32 body's (bias per column, GELU); residual is handled by
+// starting from y.
+template <class B>
+struct LinearEpi {
+  const float* bias;
+  bool gelu;
+  void operator()(float* c, int64_t ldc, int rows, int cols, int64_t m0, int64_t n0) const {
+    Epi e;
+    e.bias_col = bias;
+    e.gelu = gelu;
+    B::epilogue(c, ldc, rows, cols, e, m0, n0);
+  }
+};
+
+template <class P, class EpiFn>
+struct Q8Gemm {
+  static constexpr int MR = P::MR, NRV = P::NRV, L = P::LANES, NR = NRV * L, KCB = P::KCB;
+  using VI = typename P::VI;
+  using VF = typename P::VF;
+
+  // Panel for columns n0..n0+nc and Q8 blocks b0..b0+nb:
+  //   bq[(bb * 8 + g) * NR + j] = bytes 4g..4g+3 of block b0+bb of row n0+j (int32 lanes)
+  //   bd[bb * NR + j] = that block's scale; bs[bb * NR + j] = -128 * sum of its bytes (OFFSET)
+  static void pack(const BlockQ8_0* w, int64_t nbk, int64_t n0, int nc, int64_t b0, int nb,
+                   int32_t* bq, float* bd, int32_t* bs) {
+    for (int bb = 0; bb < nb; bb++) {
+      alignas(64) uint16_t dh[NR];
+      for (int j = 0; j < NR; j++) dh[j] = j < nc ? w[(n0 + j) * nbk + b0 + bb].d : uint16_t(0);
+      P::cvt_f16(dh, NR, bd + bb * NR);
+      int j = 0;
+      if (nc == NR) {
+        for (; j < NR; j += P::TG) {
+          const uint8_t* src[P::TG];
+          for (int t = 0; t < P::TG; t++)
+            src[t] = reinterpret_cast<const uint8_t*>(w[(n0 + j + t) * nbk + b0 + bb].qs);
+          P::transpose_groups(src, bq + int64_t(bb) * 8 * NR + j, NR, bs + bb * NR + j);
+        }
+      }
+      for (; j < NR; j++) {
+        int32_t sum = 0;
+        for (int g = 0; g < 8; g++) {
+          int32_t v = 0;
+          if (j < nc) std::memcpy(&v, w[(n0 + j) * nbk + b0 + bb].qs + 4 * g, 4);
+          bq[(int64_t(bb) * 8 + g) * NR + j] = v;
+          if (j < nc)
+            for (int i = 0; i < 4; i++) sum += w[(n0 + j) * nbk + b0 + bb].qs[4 * g + i];
+        }
+        bs[bb * NR + j] = -128 * sum;
+      }
+    }
+  }
+
+  template <int R>
+  static void ukernel(int nb, const int8_t* aq, int64_t ldq, const float* ad, int64_t ldd,
+                      const int32_t* bq, const float* bd, const int32_t* bs, float* c, int64_t ldc,
+                      bool load) {
+    VF acc[R][NRV];
+    for (int r = 0; r < R; r++)
+      for (int v = 0; v < NRV; v++) acc[r][v] = load ? P::loadf(c + r * ldc + v * L) : P::zerof();
+    for (int bb = 0; bb < nb; bb++) {
+      VI s[R][NRV];
+      for (int v = 0; v < NRV; v++) {
+        const VI init = P::OFFSET ? P::load(bs + bb * NR + v * L) : P::zero();
+        for (int r = 0; r < R; r++) s[r][v] = init;
+      }
+      const int32_t* bqb = bq + int64_t(bb) * 8 * NR;
+      const int8_t* ab = aq + bb * kQ8Block;
+      for (int g = 0; g < 8; g++) {
+        typename P::VB b[NRV];
+        for (int v = 0; v < NRV; v++) b[v] = P::loadb(bqb + g * NR + v * L);
+        for (int r = 0; r < R; r++) {
+          const auto a = P::prep(P::bcast(ab + r * ldq + 4 * g));
+          for (int v = 0; v < NRV; v++) s[r][v] = P::dot(s[r][v], a, b[v]);
+        }
+      }
+      VF da[R];
+      for (int r = 0; r < R; r++) da[r] = P::set1f(ad[r * ldd + bb]);
+      for (int v = 0; v < NRV; v++) {
+        const VF dw = P::loadf(bd + bb * NR + v * L);
+        for (int r = 0; r < R; r++) acc[r][v] = P::fmaf(P::tofloat(s[r][v]), P::mulf(dw, da[r]), acc[r][v]);
+      }
+    }
+    for (int r = 0; r < R; r++)
+      for (int v = 0; v < NRV; v++) P::storef(c + r * ldc + v * L, acc[r][v]);
+  }
+
+  template <int R>
+  static void ukernel_upto(int rows, int nb, const int8_t* aq, int64_t ldq, const float* ad,
+                           int64_t ldd, const int32_t* bq, const float* bd, const int32_t* bs,
+                           float* c, int64_t ldc, bool load) {
+    if constexpr (R > 1) {
+      if (rows < R) return ukernel_upto<R - 1>(rows, nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load);
+    }
+    ukernel<R>(nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load);
+  }
+
+  // Register-resident loop of the policy's dot-product instruction: GOP/s (2 per int8 MAC).
+  static double peak(int threads) {
+    constexpr int NA = 12;
+    const int64_t iters = 100000000 / L / 64 * 64;
+    double best = 0;
+    for (int rep = 0; rep < 3; rep++) {
+      const double t0 = peak_clock();
+      int32_t sink = 0;
+#pragma omp parallel num_threads(threads) reduction(+ : sink)
+      {
+        alignas(64) int32_t init[64] = {0};
+        alignas(64) int8_t ab[4] = {1, 2, 3, 4};
+        VI acc[NA];
+        for (int i = 0; i < NA; i++) acc[i] = P::zero();
+        typename P::VB b = P::loadb(init);
+        const auto a = P::prep(P::bcast(ab));
+        for (int64_t it = 0; it < iters; it += 64) {
+          for (int u = 0; u < 64; u++)
+            for (int i = 0; i < NA; i++) acc[i] = P::dot(acc[i], a, b);
+          peak_keep(b);
+          peak_keep(acc);
+        }
+        alignas(64) float out[64];
+        VF f = P::zerof();
+        for (int i = 0; i < NA; i++) f = P::fmaf(P::tofloat(acc[i]), P::set1f(1.0f), f);
+        P::storef(out, f);
+        sink += int32_t(out[0]);
+      }
+      const double t = peak_clock() - t0;
+      best = std::max(best, double(iters) * NA * L * 4 * 2 * threads / t * 1e-9 + 0 * sink);
+    }
+    return best;
+  }
+
+  // y = epilogue(x W^T + b): quantize x into scratch, then the panel GEMM.
+  static void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
+                     float* y, int64_t ldy, Epilogue ep, void* scratch) {
+    const EpiFn epi{bias, ep == Epilogue::gelu};
+    const int64_t N = W.rows, K = W.cols;
+    if (K % kQ8Block != 0) return linear_generic(x, M, ldx, W, bias, y, ldy, ep, scratch);
+    const Q8Act qa = q8_act_view(scratch, M, K);
+    const int64_t nbk = K / kQ8Block;
+#pragma omp parallel num_threads(threads_for(double(M) * K * 8))
+    {
+      int64_t lo, hi;
+      split_range(M, team_id(), team_size(), 1, &lo, &hi);
+      for (int64_t m = lo; m < hi; m++) P::quantize_row(x + m * ldx, K, qa.q + m * qa.Kp, qa.d + m * nbk);
+    }
+    const BlockQ8_0* w = static_cast<const BlockQ8_0*>(W.data);
+    const int64_t np = (N + NR - 1) / NR;
+    const int nkb = int((nbk + KCB - 1) / KCB);
+    const int kcb = int((nbk + nkb - 1) / nkb);
+#pragma omp parallel num_threads(threads_for(double(M) * N * K / 4))
+    {
+      const int t = team_id(), nt = team_size();
+      const int tn = int(std::min<int64_t>(nt, np));
+      const int tm = std::max(1, nt / tn);
+      int64_t p_lo = 0, p_hi = 0, m_lo = 0, m_hi = 0;
+      if (t < tn * tm) {
+        split_range(np, t % tn, tn, 1, &p_lo, &p_hi);
+        split_range(M, t / tn, tm, MR, &m_lo, &m_hi);
+      }
+      alignas(64) int32_t bq[KCB * 8 * NR];
+      alignas(64) float bd[KCB * NR];
+      alignas(64) int32_t bs[KCB * NR];
+      alignas(64) float tmp[MR * NR];
+      for (int kb = 0; kb < nkb; kb++) {
+        const int64_t b0 = int64_t(kb) * kcb;
+        const int nb = int(std::min<int64_t>(kcb, nbk - b0));
+        const bool load = kb > 0 || ep == Epilogue::residual, last = kb == nkb - 1;
+        for (int64_t p = p_lo; p < p_hi; p++) {
+          const int64_t n0 = p * NR;
+          const int nc = int(std::min<int64_t>(NR, N - n0));
+          pack(w, nbk, n0, nc, b0, nb, bq, bd, bs);
+          for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR) {
+            const int rows = int(std::min<int64_t>(MR, m_hi - m0));
+            const int8_t* aq = qa.q + m0 * qa.Kp + b0 * kQ8Block;
+            const float* ad = qa.d + m0 * nbk + b0;
+            float* ct = y + m0 * ldy + n0;
+            if (nc == NR) {
+              ukernel_upto<MR>(rows, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, ct, ldy, load);
+            } else {
+              if (load)
+                for (int r = 0; r < rows; r++) std::memcpy(tmp + r * NR, ct + r * ldy, sizeof(float) * nc);
+              ukernel_upto<MR>(rows, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, tmp, NR, load);
+              for (int r = 0; r < rows; r++) std::memcpy(ct + r * ldy, tmp + r * NR, sizeof(float) * nc);
+            }
+            if (last) epi(ct, ldy, rows, nc, m0, n0);
+          }
+        }
+      }
+    }
+  }
+};
+
+}  // namespace
+}  // namespace kernels
+}  // namespace mut3r

@@ -1,0 +1,889 @@
+// One templated body for the f32 kernels, instantiated once per instruction-set variant (each
+// isa_*.cpp includes this header and is compiled with its own flags). Portable vector code via
+// xsimd; the per-ISA pieces (tile sizes, transposes, fp16 loads, the int8 path) come from the
+// traits class `Tr` that the including source defines:
+//
+//   using arch = xsimd::<arch>;           vector type: xsimd::batch<float, arch>
+//   MR, NRV, KC                           GEMM micro-tile MR rows x NRV vectors, K block
+//   TT                                    transpose tile edge (TT x TT floats)
+//   transpose_f32(src, lds, dst, ldd)     dst[k*ldd + j] = src[j*lds + k], j, k < TT
+//   transpose_f16(src, lds, dst, ldd)     same, source fp16
+//   load_f16(p) -> batch                  W fp16 values to float
+//   ATT_BQ, ATT_BKV, ATT_DC               attention: queries per block, key vectors per block,
+//                                         output vectors per register chunk
+//   q8_linear(...)                        the int8 path (or nullptr)
+//
+// Everything sits in an anonymous namespace: each variant's instantiations have internal
+// linkage, so the linker never merges a function compiled for one ISA into another's code.
+#pragma once
+
+#include <xsimd/xsimd.hpp>
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <ctime>
+#include <limits>
+
+#include "kernels.h"
+#include "kernels_internal.h"
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+namespace mut3r {
+namespace kernels {
+namespace {
+
+inline int team_id() {
+#ifdef _OPENMP
+  return omp_get_thread_num();
+#else
+  return 0;
+#endif
+}
+inline int team_size() {
+#ifdef _OPENMP
+  return omp_get_num_threads();
+#else
+  return 1;
+#endif
+}
+
+// Contiguous share `t` of `n` items split over `nt` parts, aligned to `align`.
+inline void split_range(int64_t n, int t, int nt, int64_t align, int64_t* lo, int64_t* hi) {
+  const int64_t units = (n + align - 1) / align;
+  const int64_t u0 = units * t / nt, u1 = units * (t + 1) / nt;
+  *lo = std::min(n, u0 * align);
+  *hi = std::min(n, u1 * align);
+}
+
+// What happens to C after the last K block: v = C + bias; relu; gelu; + res.
+struct Epi {
+  const float* bias_col = nullptr;  // per output column
+  const float* bias_row = nullptr;  // per output row
+  bool relu = false;
+  bool gelu = false;
+  const float* res = nullptr;  // same layout as C, leading dimension ldr
+  int64_t ldr = 0;
+};
+
+// Fused multiply-add a * b + c. xsimd 8.1 has no AVX-512 overload (its generic fallback is a
+// multiply and an add, which -ffp-contract=off keeps apart), so AVX-512 gets the intrinsic.
+template <class A>
+inline xsimd::batch<float, A> vfma(const xsimd::batch<float, A>& a, const xsimd::batch<float, A>& b,
+                                   const xsimd::batch<float, A>& c) {
+  return xsimd::fma(a, b, c);
+}
+#if defined(__AVX512F__)
+inline xsimd::batch<float, xsimd::avx512bw> vfma(const xsimd::batch<float, xsimd::avx512bw>& a,
+                                                 const xsimd::batch<float, xsimd::avx512bw>& b,
+                                                 const xsimd::batch<float, xsimd::avx512bw>& c) {
+  return _mm512_fmadd_ps(a, b, c);
+}
+#endif
+
+// Wall clock and an optimisation barrier for the peak loops.
+inline double peak_clock() {
+#ifdef _OPENMP
+  return omp_get_wtime();
+#else
+  return double(clock()) / CLOCKS_PER_SEC;
+#endif
+}
+template <class T>
+inline void peak_keep(T& v) {
+  __asm__ volatile("" : "+m"(v));
+}
+
+inline float gelu_scalar(float v) { return 0.5f * v * (1.0f + std::erf(v * 0.70710678118654752440f)); }
+
+template <class Tr>
+struct Body {
+  using A = typename Tr::arch;
+  using V = xsimd::batch<float, A>;
+  static constexpr int W = int(V::size);
+  static constexpr int MR = Tr::MR, NRV = Tr::NRV, NR = NRV * W, KC = Tr::KC, TT = Tr::TT;
+  static_assert(KC % 8 == 0 && KC % TT == 0, "K block is a multiple of the transpose tile");
+
+  // GELU(v) = v/2 (1 + erf(v / sqrt 2)) with erf from Abramowitz & Stegun 7.1.26
+  // (|error| <= 1.5e-7, about one float ulp of 1 + erf): 1 - t P(t) exp(-z^2), t = 1/(1 + p z).
+  // A third of xsimd::erf's cost, which matters in the fused GELU epilogue of the MLPs.
+  static V gelu_v(V v) {
+    const V half(0.5f), one(1.0f), r2(0.70710678118654752440f);
+    const V z = xsimd::abs(v) * r2;
+    const V t = one / vfma(V(0.3275911f), z, one);
+    V p = vfma(V(1.061405429f), t, V(-1.453152027f));
+    p = vfma(p, t, V(1.421413741f));
+    p = vfma(p, t, V(-0.284496736f));
+    p = vfma(p, t, V(0.254829592f));
+    const V q = p * t * xsimd::exp(-(z * z));  // erfc(z)
+    const V erf_abs = one - q;
+    const V erf = xsimd::select(v < V(0.0f), -erf_abs, erf_abs);
+    return half * v * (one + erf);
+  }
+
+  // ---- GEMM micro-kernel: C[R][NR] (+)= A[R][kc] * Bp[kc][NR] ------------------------------
+
+  // ACOL: A is column-major (A[r][k] at a[k * lda + r]), as conv_transpose's weights are.
+  template <int R, bool ACOL = false>
+  static void ukernel(int kc, const float* a, int64_t lda, const float* bp, float* c, int64_t ldc,
+                      bool load) {
+    V acc[R][NRV];
+    if (load) {
+      for (int r = 0; r < R; r++)
+        for (int v = 0; v < NRV; v++) acc[r][v] = V::load_unaligned(c + r * ldc + v * W);
+    } else {
+      for (int r = 0; r < R; r++)
+        for (int v = 0; v < NRV; v++) acc[r][v] = V(0.0f);
+    }
+    if constexpr (ACOL) {
+      for (int k = 0; k < kc; k++) {
+        V b[NRV];
+        for (int v = 0; v < NRV; v++) b[v] = V::load_aligned(bp + k * NR + v * W);
+        const float* ak = a + k * lda;
+        for (int r = 0; r < R; r++) {
+          const V av(ak[r]);
+          for (int v = 0; v < NRV; v++) acc[r][v] = vfma(av, b[v], acc[r][v]);
+        }
+      }
+    } else {
+      const float* ar[R];
+      for (int r = 0; r < R; r++) ar[r] = a + r * lda;
+      for (int k = 0; k < kc; k++) {
+        V b[NRV];
+        for (int v = 0; v < NRV; v++) b[v] = V::load_aligned(bp + k * NR + v * W);
+        for (int r = 0; r < R; r++) {
+          const V av(ar[r][k]);
+          for (int v = 0; v < NRV; v++) acc[r][v] = vfma(av, b[v], acc[r][v]);
+        }
+      }
+    }
+    for (int r = 0; r < R; r++)
+      for (int v = 0; v < NRV; v++) acc[r][v].store_unaligned(c + r * ldc + v * W);
+  }
+
+  template <int R, bool ACOL = false>
+  static void ukernel_upto(int rows, int kc, const float* a, int64_t lda, const float* bp, float* c,
+                           int64_t ldc, bool load) {
+    if constexpr (R > 1) {
+      if (rows < R) return ukernel_upto<R - 1, ACOL>(rows, kc, a, lda, bp, c, ldc, load);
+    }
+    ukernel<R, ACOL>(kc, a, lda, bp, c, ldc, load);
+  }
+
+  static void epilogue(float* c, int64_t ldc, int rows, int cols, const Epi& e, int64_t m0,
+                       int64_t n0) {
+    if (!e.bias_col && !e.bias_row && !e.relu && !e.gelu && !e.res) return;
+    for (int r = 0; r < rows; r++) {
+      float* cr = c + r * ldc;
+      const float* rr = e.res ? e.res + (m0 + r) * e.ldr + n0 : nullptr;
+      const float brow = e.bias_row ? e.bias_row[m0 + r] : 0.0f;
+      int j = 0;
+      for (; j + W <= cols; j += W) {
+        V v = V::load_unaligned(cr + j) + V(brow);
+        if (e.bias_col) v += V::load_unaligned(e.bias_col + n0 + j);
+        if (e.relu) v = xsimd::max(v, V(0.0f));
+        if (e.gelu) v = gelu_v(v);
+        if (rr) v += V::load_unaligned(rr + j);
+        v.store_unaligned(cr + j);
+      }
+      for (; j < cols; j++) {
+        float v = cr[j] + brow;
+        if (e.bias_col) v += e.bias_col[n0 + j];
+        if (e.relu) v = std::max(v, 0.0f);
+        if (e.gelu) v = gelu_scalar(v);
+        if (rr) v += rr[j];
+        cr[j] = v;
+      }
+    }
+  }
+
+  // C[M, N] = A[M, K] * B[K, N] (+ C if load_first) then the epilogue. B is supplied as packed
+  // panels by pack(n0, nc, k0, kc, bp): bp[k * NR + j] = B[k0 + k][n0 + j], zero for j >= nc.
+  // Loop orders. kb_outer (linear): K blocks outermost, so the A block (all rows x kc) stays
+  // in L2 while the panels pass; large K blocks keep C traffic low. panel_outer (conv, where A
+  // is the small weight matrix and N the huge pixel count): each panel's C tile stays in L1/L2
+  // across small K blocks whose packed panel fits L1.
+  enum class Order { kb_outer, panel_outer };
+
+  template <class Pack>
+  static void gemm(int64_t M, int64_t N, int64_t K, const float* a, int64_t lda, float* c,
+                   int64_t ldc, bool load_first, const Epi& e, const Pack& pack,
+                   Order order = Order::kb_outer, int kc_cap = KC) {
+    const int64_t np = (N + NR - 1) / NR;
+    const int nkb = int(std::max<int64_t>(1, (K + kc_cap - 1) / kc_cap));
+    const int kcb = int(std::min<int64_t>(kc_cap, ((K + nkb - 1) / nkb + 7) / 8 * 8));
+#pragma omp parallel num_threads(threads_for(double(M) * N * K))
+    {
+      const int t = team_id(), nt = team_size();
+      // Threads split the panels; if there are fewer panels than threads, also the rows.
+      const int tn = int(std::min<int64_t>(nt, np));
+      const int tm = std::max(1, nt / tn);
+      int64_t p_lo = 0, p_hi = 0, m_lo = 0, m_hi = 0;
+      if (t < tn * tm) {
+        split_range(np, t % tn, tn, 1, &p_lo, &p_hi);
+        split_range(M, t / tn, tm, MR, &m_lo, &m_hi);
+      }
+      alignas(64) float bp[KC * NR];
+      alignas(64) float tmp[MR * NR];
+      auto step = [&](int kb, int64_t p) {
+        const int64_t k0 = int64_t(kb) * kcb;
+        const int kc = int(std::min<int64_t>(kcb, K - k0));
+        const bool load = kb > 0 || load_first, last = kb == nkb - 1;
+        const int64_t n0 = p * NR;
+        const int nc = int(std::min<int64_t>(NR, N - n0));
+        pack(n0, nc, k0, kc, bp);
+        for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR) {
+          const int rows = int(std::min<int64_t>(MR, m_hi - m0));
+          float* ct = c + m0 * ldc + n0;
+          if (nc == NR) {
+            ukernel_upto<MR>(rows, kc, a + m0 * lda + k0, lda, bp, ct, ldc, load);
+          } else {
+            if (load)
+              for (int r = 0; r < rows; r++) std::memcpy(tmp + r * NR, ct + r * ldc, sizeof(float) * nc);
+            ukernel_upto<MR>(rows, kc, a + m0 * lda + k0, lda, bp, tmp, NR, load);
+            for (int r = 0; r < rows; r++) std::memcpy(ct + r * ldc, tmp + r * NR, sizeof(float) * nc);
+          }
+          if (last) epilogue(ct, ldc, rows, nc, e, m0, n0);
+        }
+      };
+      if (order == Order::kb_outer) {
+        for (int kb = 0; kb < nkb; kb++)
+          for (int64_t p = p_lo; p < p_hi; p++) step(kb, p);
+      } else {
+        for (int64_t p = p_lo; p < p_hi; p++)
+          for (int kb = 0; kb < nkb; kb++) step(kb, p);
+      }
+    }
+  }
+
+  // Packs rows n0.. of a row-major [N, K] weight (transposed into the panel).
+  template <class T>
+  static void pack_nk(const T* w, int64_t ldw, int nc, int kc, float* bp) {
+    int j = 0;
+    if (nc == NR) {
+      for (; j + TT <= nc; j += TT) {
+        int k = 0;
+        for (; k + TT <= kc; k += TT) {
+          if constexpr (std::is_same<T, float>::value)
+            Tr::transpose_f32(w + j * ldw + k, ldw, bp + k * NR + j, NR);
+          else
+            Tr::transpose_f16(w + j * ldw + k, ldw, bp + k * NR + j, NR);
+        }
+        for (; k < kc; k++)
+          for (int jj = j; jj < j + TT; jj++) bp[k * NR + jj] = to_f32(w[jj * ldw + k]);
+      }
+    }
+    for (int k = 0; k < kc; k++) {
+      for (int jj = j; jj < nc; jj++) bp[k * NR + jj] = to_f32(w[jj * ldw + k]);
+      for (int jj = nc; jj < NR; jj++) bp[k * NR + jj] = 0.0f;
+    }
+  }
+  static float to_f32(float v) { return v; }
+  static float to_f32(uint16_t h) { return fp16_bits_to_fp32(h); }
+
+  // ---- small M: dot products straight from the weight rows --------------------------------
+
+  template <class T, int MM>
+  static void gemv_rows(const float* x, int64_t ldx, const T* w, int64_t K, int nr, float* out) {
+    // out[m * 4 + j] = dot(x_m, w_j) for j < nr (<= 4)
+    V acc[MM][4];
+    for (int m = 0; m < MM; m++)
+      for (int j = 0; j < 4; j++) acc[m][j] = V(0.0f);
+    const T* wr[4];
+    for (int j = 0; j < 4; j++) wr[j] = w + std::min(j, nr - 1) * K;
+    int64_t k = 0;
+    for (; k + W <= K; k += W) {
+      V wv[4];
+      for (int j = 0; j < 4; j++) wv[j] = load_w(wr[j] + k);
+      for (int m = 0; m < MM; m++) {
+        const V xv = V::load_unaligned(x + m * ldx + k);
+        for (int j = 0; j < 4; j++) acc[m][j] = vfma(xv, wv[j], acc[m][j]);
+      }
+    }
+    for (int m = 0; m < MM; m++)
+      for (int j = 0; j < nr; j++) {
+        float s = xsimd::hadd(acc[m][j]);
+        for (int64_t kk = k; kk < K; kk++) s += x[m * ldx + kk] * to_f32(wr[j][kk]);
+        out[m * 4 + j] = s;
+      }
+  }
+  static V load_w(const float* p) { return V::load_unaligned(p); }
+  static V load_w(const uint16_t* p) { return Tr::load_f16(p); }
+
+  template <class T>
+  static void gemv(const float* x, int64_t M, int64_t ldx, const T* w, int64_t N, int64_t K,
+                   const float* bias, float* y, int64_t ldy, Epilogue ep) {
+#pragma omp parallel num_threads(threads_for(double(M) * N * K))
+    {
+      int64_t lo, hi;
+      split_range(N, team_id(), team_size(), 4, &lo, &hi);
+      float out[4 * 4];
+      for (int64_t n = lo; n < hi; n += 4) {
+        const int nr = int(std::min<int64_t>(4, hi - n));
+        for (int64_t m0 = 0; m0 < M; m0 += 4) {
+          const int mm = int(std::min<int64_t>(4, M - m0));
+          const float* xm = x + m0 * ldx;
+          switch (mm) {
+            case 1: gemv_rows<T, 1>(xm, ldx, w + n * K, K, nr, out); break;
+            case 2: gemv_rows<T, 2>(xm, ldx, w + n * K, K, nr, out); break;
+            case 3: gemv_rows<T, 3>(xm, ldx, w + n * K, K, nr, out); break;
+            default: gemv_rows<T, 4>(xm, ldx, w + n * K, K, nr, out); break;
+          }
+          for (int m = 0; m < mm; m++)
+            for (int j = 0; j < nr; j++) {
+              float v = out[m * 4 + j] + (bias ? bias[n + j] : 0.0f);
+              float& d = y[(m0 + m) * ldy + n + j];
+              if (ep == Epilogue::gelu) v = gelu_scalar(v);
+              if (ep == Epilogue::residual) v += d;
+              d = v;
+            }
+        }
+      }
+    }
+  }
+
+  // ---- linear -----------------------------------------------------------------------------
+
+  template <class T>
+  static void linear_typed(const float* x, int64_t M, int64_t ldx, const T* w, int64_t N,
+                           int64_t K, const float* bias, float* y, int64_t ldy, Epilogue ep) {
+    if (M <= 4) return gemv<T>(x, M, ldx, w, N, K, bias, y, ldy, ep);
+    Epi e;
+    e.bias_col = bias;
+    e.gelu = ep == Epilogue::gelu;
+    gemm(M, N, K, x, ldx, y, ldy, ep == Epilogue::residual, e,
+         [&](int64_t n0, int nc, int64_t k0, int kc, float* bp) {
+           pack_nk<T>(w + n0 * K + k0, K, nc, kc, bp);
+         });
+  }
+
+  static void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
+                     float* y, int64_t ldy, Epilogue ep, void* scratch) {
+    switch (W.type) {
+      case WeightType::f32:
+        return linear_typed<float>(x, M, ldx, static_cast<const float*>(W.data), W.rows, W.cols,
+                                   bias, y, ldy, ep);
+      case WeightType::f16:
+        return linear_typed<uint16_t>(x, M, ldx, static_cast<const uint16_t*>(W.data), W.rows,
+                                      W.cols, bias, y, ldy, ep);
+      case WeightType::q8_0:
+        if (scratch && Tr::q8_linear)
+          return Tr::q8_linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
+        return linear_generic(x, M, ldx, W, bias, y, ldy, ep, scratch);
+    }
+  }
+
+  // ---- conv2d as a GEMM: C[Cout, pixels] = Wt[Cout, Cin*k*k] * im2col --------------------
+
+  static void conv2d(const Conv2dArgs& a) {
+    if (a.weight.type != WeightType::f32) return conv2d_generic(a);
+    const int k = a.k, KK = k * k, s = a.stride;
+    const int64_t HWo = int64_t(a.h_out) * a.w_out, K = int64_t(a.c_in) * KK;
+    Epi e;
+    e.bias_row = a.bias;
+    e.relu = a.relu_output;
+    e.res = a.residual;
+    e.ldr = HWo;
+    const float* in = a.in;
+    const bool relu_in = a.relu_input;
+    auto pack = [&](int64_t n0, int nc, int64_t k0, int kc, float* bp) {
+      // The panel's pixels as runs within one output row (the same for every K row).
+      struct Run { int j, len, y, x0; };
+      Run runs[NR];
+      int nruns = 0;
+      for (int j = 0; j < nc;) {
+        const int64_t pix = n0 + j;
+        const int y = int(pix / a.w_out), x0 = int(pix % a.w_out);
+        const int len = std::min(nc - j, a.w_out - x0);
+        runs[nruns++] = {j, len, y, x0};
+        j += len;
+      }
+      int ci = int(k0 / KK), ky = int(k0 % KK) / k, kx = int(k0 % KK) % k;
+      for (int kk = 0; kk < kc; kk++, kx++) {
+        if (kx == k) { kx = 0; if (++ky == k) { ky = 0; ci++; } }
+        const float* plane = in + int64_t(ci) * a.h_in * a.w_in;
+        float* dst = bp + int64_t(kk) * NR;
+        for (int ri = 0; ri < nruns; ri++) {
+          const Run& run = runs[ri];
+          const int len = run.len;
+          const int iy = run.y * s - a.pad + ky;
+          float* d = dst + run.j;
+          if (iy < 0 || iy >= a.h_in) {
+            for (int i = 0; i < len; i++) d[i] = 0.0f;
+            continue;
+          }
+          const float* src = plane + int64_t(iy) * a.w_in;
+          const int ix0 = run.x0 * s - a.pad + kx;
+          if (s == 1) {
+            // valid i: 0 <= ix0 + i < w_in
+            const int lo = std::min(len, std::max(0, -ix0)), hi = std::max(lo, std::min(len, a.w_in - ix0));
+            int i = 0;
+            for (; i < lo; i++) d[i] = 0.0f;
+            if (relu_in) {
+              for (; i + W <= hi; i += W)
+                xsimd::max(V::load_unaligned(src + ix0 + i), V(0.0f)).store_unaligned(d + i);
+              for (; i < hi; i++) d[i] = std::max(src[ix0 + i], 0.0f);
+            } else {
+              for (; i + W <= hi; i += W) V::load_unaligned(src + ix0 + i).store_unaligned(d + i);
+              for (; i < hi; i++) d[i] = src[ix0 + i];
+            }
+            for (; i < len; i++) d[i] = 0.0f;
+          } else {
+            for (int i = 0; i < len; i++) {
+              const int ix = ix0 + i * s;
+              const float v = ix >= 0 && ix < a.w_in ? src[ix] : 0.0f;
+              d[i] = relu_in ? std::max(v, 0.0f) : v;
+            }
+          }
+        }
+        for (int j = nc; j < NR; j++) dst[j] = 0.0f;
+      }
+    };
+    gemm(a.c_out, HWo, K, static_cast<const float*>(a.weight.data), K, a.out, HWo, false, e, pack,
+         Order::panel_outer, Tr::KC_CONV);
+  }
+
+  // ---- conv_transpose (k == s) as one GEMM per call -----------------------------------------
+  //
+  // C[m = (co, i, j)][p = (y, x)] = sum_ci W[ci][m] * in[ci][p]: A = the weight viewed as
+  // [Cin, Cout*k*k], read column-major; B = the input (panels copied as for a 1x1 conv); each
+  // tile is scattered to out[co][y*k + i][x*k + j] with the bias.
+  static void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float* weight,
+                                    const float* bias, int c_out, int k, float* out) {
+    const int64_t HW = int64_t(h) * w, Mrows = int64_t(c_out) * k * k, Wo = int64_t(w) * k;
+    if (c_in > KC || c_in <= 0 || HW <= 0)
+      return conv_transpose_k_eq_s_generic(in, c_in, h, w, weight, bias, c_out, k, out);
+    const int64_t np = (HW + NR - 1) / NR;
+#pragma omp parallel num_threads(threads_for(double(Mrows) * HW * c_in))
+    {
+      int64_t p_lo, p_hi;
+      split_range(np, team_id(), team_size(), 1, &p_lo, &p_hi);
+      alignas(64) float bp[KC * NR];
+      alignas(64) float tmp[MR * NR];
+      for (int64_t p = p_lo; p < p_hi; p++) {
+        const int64_t n0 = p * NR;
+        const int nc = int(std::min<int64_t>(NR, HW - n0));
+        for (int ci = 0; ci < c_in; ci++) {
+          const float* src = in + ci * HW + n0;
+          float* d = bp + ci * NR;
+          int j = 0;
+          for (; j + W <= nc; j += W) V::load_unaligned(src + j).store_aligned(d + j);
+          for (; j < nc; j++) d[j] = src[j];
+          for (; j < NR; j++) d[j] = 0.0f;
+        }
+        for (int64_t m0 = 0; m0 < Mrows; m0 += MR) {
+          const int rows = int(std::min<int64_t>(MR, Mrows - m0));
+          ukernel_upto<MR, true>(rows, c_in, weight + m0, Mrows, bp, tmp, NR, false);
+          for (int r = 0; r < rows; r++) {
+            const int64_t m = m0 + r;
+            const int co = int(m / (k * k)), i = int(m / k % k), jj = int(m % k);
+            const float b = bias ? bias[co] : 0.0f;
+            float* o = out + int64_t(co) * HW * k * k + int64_t(i) * Wo + jj;
+            int64_t y = n0 / w, x = n0 % w;
+            for (int t = 0; t < nc; t++) {
+              o[y * k * Wo + x * k] = tmp[r * NR + t] + b;
+              if (++x == w) { x = 0; y++; }
+            }
+          }
+        }
+      }
+    }
+  }
+
+  static void upsample2x_bilinear_ac(const float* in, int C, int h, int w, float* out) {
+    const int Ho = 2 * h, Wo = 2 * w;
+    if (Wo > 8192 || h <= 0 || w <= 0) return upsample2x_bilinear_ac_generic(in, C, h, w, out);
+    const float sy = Ho > 1 ? float(h - 1) / float(Ho - 1) : 0.0f;
+    const float sx = Wo > 1 ? float(w - 1) / float(Wo - 1) : 0.0f;
+#pragma omp parallel num_threads(threads_for(double(C) * Ho * Wo * 4))
+    {
+      int32_t x0[8192];  // per output column: left input column and its weight
+      float lx[8192];
+      for (int ox = 0; ox < Wo; ox++) {
+        const float fx = sx * float(ox);
+        x0[ox] = std::min(int(fx), w - 1);
+        lx[ox] = fx - float(x0[ox]);
+      }
+      alignas(64) float row[4096 + 16];  // the vertically blended input row
+      int64_t lo, hi;
+      split_range(int64_t(C) * Ho, team_id(), team_size(), 1, &lo, &hi);
+      for (int64_t task = lo; task < hi; task++) {
+        const int c = int(task / Ho), oy = int(task % Ho);
+        const float fy = sy * float(oy);
+        const int y0 = std::min(int(fy), h - 1), y1 = std::min(y0 + 1, h - 1);
+        const float ly1 = fy - float(y0), ly0 = 1.0f - ly1;
+        const float* r0 = in + (int64_t(c) * h + y0) * w;
+        const float* r1 = in + (int64_t(c) * h + y1) * w;
+        int x = 0;
+        for (; x + W <= w; x += W)
+          (V::load_unaligned(r0 + x) * V(ly0) + V::load_unaligned(r1 + x) * V(ly1)).store_aligned(row + x);
+        for (; x < w; x++) row[x] = r0[x] * ly0 + r1[x] * ly1;
+        row[w] = row[w - 1];
+        float* o = out + (int64_t(c) * Ho + oy) * Wo;
+        int ox = 0;  // (a gather version measured slower than this scalar loop on Zen 5)
+        for (; ox < Wo; ox++) {
+          const float* rr = row + x0[ox];
+          o[ox] = (1.0f - lx[ox]) * rr[0] + lx[ox] * rr[1];
+        }
+      }
+    }
+  }
+
+  // ---- attention --------------------------------------------------------------------------
+
+  static constexpr int BQ = Tr::ATT_BQ, BKV = Tr::ATT_BKV, BK = BKV * W, DC = Tr::ATT_DC;
+
+  // s[BQ][BK] = q rows . kt block ([hd][BK])
+  static void att_scores(const float* const* qr, int hd, const float* kt, float* s) {
+    V acc[BQ][BKV];
+    for (int i = 0; i < BQ; i++)
+      for (int v = 0; v < BKV; v++) acc[i][v] = V(0.0f);
+    for (int j = 0; j < hd; j++) {
+      V kv[BKV];
+      for (int v = 0; v < BKV; v++) kv[v] = V::load_aligned(kt + j * BK + v * W);
+      for (int i = 0; i < BQ; i++) {
+        const V qb(qr[i][j]);
+        for (int v = 0; v < BKV; v++) acc[i][v] = vfma(qb, kv[v], acc[i][v]);
+      }
+    }
+    for (int i = 0; i < BQ; i++)
+      for (int v = 0; v < BKV; v++) acc[i][v].store_aligned(s + i * BK + v * W);
+  }
+
+  // o[BQ][NC vectors] = o * alpha + p[BQ][nk] . v[nk][NC vectors]
+  template <int NC>
+  static void att_pv(const float* p, int nk, const float* vb, int64_t ldv, float* o, int ldo,
+                     const float* alpha) {
+    V acc[BQ][NC];
+    for (int i = 0; i < BQ; i++)
+      for (int c = 0; c < NC; c++) acc[i][c] = V::load_aligned(o + i * ldo + c * W) * V(alpha[i]);
+    for (int kk = 0; kk < nk; kk++) {
+      const float* vr = vb + kk * ldv;
+      V vv[NC];
+      for (int c = 0; c < NC; c++) vv[c] = V::load_unaligned(vr + c * W);
+      for (int i = 0; i < BQ; i++) {
+        const V pb(p[i * BK + kk]);
+        for (int c = 0; c < NC; c++) acc[i][c] = vfma(pb, vv[c], acc[i][c]);
+      }
+    }
+    for (int i = 0; i < BQ; i++)
+      for (int c = 0; c < NC; c++) acc[i][c].store_aligned(o + i * ldo + c * W);
+  }
+
+  template <int NC>
+  static void att_pv_upto(int nc, const float* p, int nk, const float* vb, int64_t ldv, float* o,
+                          int ldo, const float* alpha) {
+    if constexpr (NC > 1) {
+      if (nc < NC) return att_pv_upto<NC - 1>(nc, p, nk, vb, ldv, o, ldo, alpha);
+    }
+    att_pv<NC>(p, nk, vb, ldv, o, ldo, alpha);
+  }
+
+  static size_t att_thread_floats(int n_k, int hd) {
+    const size_t nkp = size_t((n_k + BK - 1) / BK) * BK;
+    return nkp * size_t(hd) + size_t(BQ) * BK + size_t(BQ) * hd + size_t(BQ) * nkp + 3 * nkp + 7 * 16;
+  }
+
+  static void attention(const AttentionArgs& a) {
+    const int hd = a.head_dim, nk = a.n_k;
+    if (hd % W != 0 || a.n_q <= 0 || nk <= 0 || BQ > 8 || BK > 64 ||
+        a.n_heads <= 0)
+      return attention_generic(a);
+    const int nkb = (nk + BK - 1) / BK, nkp = nkb * BK;
+    const int nqb = (a.n_q + BQ - 1) / BQ;
+    const bool probe = a.key_prob_sum != nullptr;
+    const bool pair_mul = a.pair_g && a.pair_beta == 1.0f;
+    const bool pair_log = a.pair_g && !pair_mul;
+    const int T = max_threads();
+    const size_t per = att_thread_floats(nk, hd);
+    auto align16 = [](float* p) {
+      return reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(p) + 63) & ~uintptr_t(63));
+    };
+    const int used = std::min(T, threads_for(double(a.n_q) * nk * hd * a.n_heads * 2));
+    int team = 1;  // the team OpenMP actually gave (may be smaller than asked)
+#pragma omp parallel num_threads(used)
+    {
+      const int t = team_id(), nt = team_size();
+      if (t == 0) team = nt;
+      float* base = a.scratch + size_t(t) * per;
+      float* kt = align16(base);
+      float* s = align16(kt + size_t(nkp) * hd);
+      float* o = align16(s + BQ * BK);
+      float* lg = align16(o + BQ * hd);
+      float* kbias = align16(lg + size_t(BQ) * nkp);
+      float* gpad = align16(kbias + nkp);
+      float* ps = align16(gpad + nkp);
+      for (int kk = 0; kk < nkp; kk++) {
+        kbias[kk] = kk < nk ? (a.key_bias ? a.key_bias[kk] : 0.0f) : -INFINITY;
+        gpad[kk] = kk < nk && a.pair_g ? a.pair_g[kk] : 0.0f;
+        ps[kk] = 0.0f;
+      }
+      int64_t lo, hi;
+      split_range(int64_t(a.n_heads) * nqb, t, nt, 1, &lo, &hi);
+      int cur = -1;
+      const V vscale(a.scale), veps(a.pair_eps), vbeta(a.pair_beta), one(1.0f);
+      for (int64_t task = lo; task < hi; task++) {
+        const int h = int(task / nqb), qb = int(task % nqb);
+        if (h != cur) {  // K^T of this head, key blocks [hd][BK], padded keys zero
+          for (int kbk = 0; kbk < nkb; kbk++) {
+            float* dst = kt + size_t(kbk) * hd * BK;
+            for (int kk = 0; kk < BK; kk++) {
+              const int key = kbk * BK + kk;
+              if (key < nk) {
+                const float* src = a.k + int64_t(key) * a.ldk + h * hd;
+                for (int j = 0; j < hd; j++) dst[j * BK + kk] = src[j];
+              } else {
+                for (int j = 0; j < hd; j++) dst[j * BK + kk] = 0.0f;
+              }
+            }
+          }
+          cur = h;
+        }
+        const int q0 = qb * BQ, nq = std::min(BQ, a.n_q - q0);
+        const float* qr[BQ];
+        float mrow[BQ], lrow[BQ], alpha[BQ], gq[BQ];
+        for (int i = 0; i < BQ; i++) {
+          const int qi = q0 + std::min(i, nq - 1);
+          qr[i] = a.q + int64_t(qi) * a.ldq + h * hd;
+          mrow[i] = -INFINITY;
+          lrow[i] = 0.0f;
+          gq[i] = a.pair_g ? 1.0f - a.pair_g[qi] : 0.0f;
+        }
+        std::fill(o, o + BQ * hd, 0.0f);
+        for (int kbk = 0; kbk < nkb; kbk++) {
+          const int key0 = kbk * BK;
+          att_scores(qr, hd, kt + size_t(kbk) * hd * BK, s);
+          const bool add_bias = a.key_bias || (kbk == nkb - 1 && nkp != nk);
+          for (int i = 0; i < BQ; i++) {
+            V mx(-INFINITY);
+            for (int v = 0; v < BKV; v++) {
+              V x = V::load_aligned(s + i * BK + v * W) * vscale;
+              if (add_bias) x += V::load_aligned(kbias + key0 + v * W);
+              if (pair_log) {
+                const V f = xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + key0 + v * W));
+                x = vfma(vbeta, xsimd::log(f), x);
+              }
+              x.store_aligned(s + i * BK + v * W);
+              mx = xsimd::max(mx, x);
+            }
+            const float m = std::max(mrow[i], Tr::hmax(mx));
+            alpha[i] = m == mrow[i] ? 1.0f : std::exp(mrow[i] - m);  // max unchanged: no rescale
+            mrow[i] = m;
+            if (probe) std::memcpy(lg + size_t(i) * nkp + key0, s + i * BK, sizeof(float) * BK);
+            V sum(0.0f);
+            const V vm(m);
+            for (int v = 0; v < BKV; v++) {
+              V e = xsimd::exp(V::load_aligned(s + i * BK + v * W) - vm);
+              if (pair_mul)
+                e *= xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + key0 + v * W));
+              e.store_aligned(s + i * BK + v * W);
+              sum += e;
+            }
+            lrow[i] = lrow[i] * alpha[i] + xsimd::hadd(sum);
+          }
+          const int nkv = std::min(BK, nk - key0);
+          const float* vb = a.v + int64_t(key0) * a.ldv + h * hd;
+          for (int d0 = 0; d0 < hd; d0 += DC * W) {
+            const int nc = std::min(DC, (hd - d0) / W);
+            att_pv_upto<DC>(nc, s, nkv, vb + d0, a.ldv, o + d0, hd, alpha);
+          }
+        }
+        for (int i = 0; i < nq; i++) {
+          const float r = (a.row_scale ? a.row_scale[q0 + i] : 1.0f) / lrow[i];
+          float* dst = a.out + int64_t(q0 + i) * a.ldo + h * hd;
+          for (int d = 0; d < hd; d += W) (V::load_aligned(o + i * hd + d) * V(r)).store_unaligned(dst + d);
+        }
+        if (probe) {
+          for (int i = 0; i < nq; i++) {
+            const V vm(mrow[i]), il(1.0f / lrow[i]);
+            const float* li = lg + size_t(i) * nkp;
+            for (int kk = 0; kk < nkp; kk += W) {
+              V p = xsimd::exp(V::load_aligned(li + kk) - vm);
+              if (pair_mul) p *= xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + kk));
+              (V::load_aligned(ps + kk) + p * il).store_aligned(ps + kk);
+            }
+          }
+        }
+      }
+    }
+    if (probe) {  // fixed order over threads: deterministic for a fixed thread count
+      for (int t = 0; t < team; t++) {
+        float* base = a.scratch + size_t(t) * per;
+        float* kt = align16(base);
+        float* s = align16(kt + size_t(nkp) * hd);
+        float* o = align16(s + BQ * BK);
+        float* lg = align16(o + BQ * hd);
+        float* kbias = align16(lg + size_t(BQ) * nkp);
+        float* gpad = align16(kbias + nkp);
+        float* ps = align16(gpad + nkp);
+        for (int kk = 0; kk < nk; kk++) a.key_prob_sum[kk] += ps[kk];
+      }
+    }
+  }
+
+  // ---- RoPE2D -------------------------------------------------------------------------------
+  //
+  // Same arithmetic as rope2d_generic, vectorised over the pair index j within each head: the
+  // angles' cos/sin once per row (scalar std::cos/std::sin, as the reference), products and
+  // sums unfused, fp16 rounding by the hardware's round-to-nearest-even conversions (exact).
+  static void rope2d(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim,
+                     const int32_t* pos, float base, float f0, bool fp16_round_io) {
+    const int Q = head_dim / 4;
+    if (head_dim % 4 != 0 || Q > 64 || Q < 1)
+      return rope2d_generic(x, rows, ldx, n_heads, head_dim, pos, base, f0, fp16_round_io);
+    float theta[64];
+    for (int j = 0; j < Q; j++) theta[j] = f0 * (1.0f / std::pow(base, float(j) / float(Q)));
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(rows) * n_heads * head_dim * 4))
+    for (int64_t r = 0; r < rows; r++) {
+      float* xr = x + r * ldx;
+      alignas(64) float cs[2][64], sn[2][64];
+      for (int half = 0; half < 2; half++) {
+        const float p = float(pos[2 * r + half]);
+        for (int j = 0; j < Q; j++) {
+          const float ang = p * theta[j];
+          cs[half][j] = std::cos(ang);
+          sn[half][j] = std::sin(ang);
+        }
+      }
+      for (int h = 0; h < n_heads; h++) {
+        for (int half = 0; half < 2; half++) {
+          float* u = xr + h * head_dim + half * 2 * Q;
+          int j = 0;
+          for (; j + W <= Q; j += W) {
+            V a = V::load_unaligned(u + j), b = V::load_unaligned(u + j + Q);
+            if (fp16_round_io) { a = Tr::fp16_round(a); b = Tr::fp16_round(b); }
+            const V c = V::load_aligned(cs[half] + j), sv = V::load_aligned(sn[half] + j);
+            const V ac = a * c, bs = b * sv, bc = b * c, as = a * sv;
+            V na = ac - bs, nb = bc + as;
+            if (fp16_round_io) { na = Tr::fp16_round(na); nb = Tr::fp16_round(nb); }
+            na.store_unaligned(u + j);
+            nb.store_unaligned(u + j + Q);
+          }
+          for (; j < Q; j++) {
+            float a = u[j], b = u[j + Q];
+            if (fp16_round_io) { a = fp16_round(a); b = fp16_round(b); }
+            const float c = cs[half][j], sv = sn[half][j];
+            const float ac = a * c, bs = b * sv, bc = b * c, as = a * sv;
+            float na = ac - bs, nb = bc + as;
+            if (fp16_round_io) { na = fp16_round(na); nb = fp16_round(nb); }
+            u[j] = na;
+            u[j + Q] = nb;
+          }
+        }
+      }
+    }
+  }
+
+  // ---- layernorm, GELU, SiLU --------------------------------------------------------------
+
+  static void layernorm(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                        const float* b, float eps, float* y, int64_t ldy, const float* ms,
+                        const float* mh) {
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(rows) * C * 4))
+    for (int64_t r = 0; r < rows; r++) {
+      const float* xr = x + r * ldx;
+      float* yr = y + r * ldy;
+      V s0(0.0f);
+      int64_t c = 0;
+      for (; c + W <= C; c += W) s0 += V::load_unaligned(xr + c);
+      double sum = double(xsimd::hadd(s0));
+      for (; c < C; c++) sum += xr[c];
+      const float m = float(sum / double(C));
+      V v0(0.0f);
+      const V vm(m);
+      for (c = 0; c + W <= C; c += W) {
+        const V d = V::load_unaligned(xr + c) - vm;
+        v0 = vfma(d, d, v0);
+      }
+      double var = double(xsimd::hadd(v0));
+      for (; c < C; c++) var += double(xr[c] - m) * double(xr[c] - m);
+      var /= double(C);
+      const float rstd = float(1.0 / std::sqrt(var + double(eps)));
+      const V vr(rstd), one(1.0f);
+      for (c = 0; c + W <= C; c += W) {
+        V v = (V::load_unaligned(xr + c) - vm) * vr * V::load_unaligned(w + c) + V::load_unaligned(b + c);
+        if (ms) v = vfma(v, one + V::load_unaligned(ms + c), V::load_unaligned(mh + c));
+        v.store_unaligned(yr + c);
+      }
+      for (; c < C; c++) {
+        float v = (xr[c] - m) * rstd * w[c] + b[c];
+        if (ms) v = v * (1.0f + ms[c]) + mh[c];
+        yr[c] = v;
+      }
+    }
+  }
+
+  static void gelu(float* x, int64_t n) {
+#pragma omp parallel num_threads(threads_for(double(n) * 16))
+    {
+      int64_t lo, hi;
+      split_range(n, team_id(), team_size(), W, &lo, &hi);
+      int64_t i = lo;
+      for (; i + W <= hi; i += W) gelu_v(V::load_unaligned(x + i)).store_unaligned(x + i);
+      for (; i < hi; i++) x[i] = gelu_scalar(x[i]);
+    }
+  }
+
+  static void silu(const float* x, float* y, int64_t n) {
+    int64_t i = 0;
+    const V one(1.0f);
+    for (; i + W <= n; i += W) {
+      const V v = V::load_unaligned(x + i);
+      (v / (one + xsimd::exp(-v))).store_unaligned(y + i);
+    }
+    for (; i < n; i++) y[i] = x[i] / (1.0f + std::exp(-x[i]));
+  }
+
+  // ---- peak loop ---------------------------------------------------------------------------
+
+  static double peak_f32(int threads) {
+    constexpr int NA = 12;
+    const int64_t iters = (200000000 / W + 63) / 64 * 64;  // ~25 ms per repetition
+    double best = 0;
+    for (int rep = 0; rep < 3; rep++) {
+      const double t0 = peak_clock();
+      float sink = 0;
+#pragma omp parallel num_threads(threads) reduction(+ : sink)
+      {
+        V acc[NA];
+        for (int i = 0; i < NA; i++) acc[i] = V(float(i) * 1e-3f);
+        V b(0.999f), c(1e-4f);
+        for (int64_t it = 0; it < iters; it += 64) {
+          for (int u = 0; u < 64; u++)
+            for (int i = 0; i < NA; i++) acc[i] = vfma(acc[i], b, c);
+          peak_keep(b);
+        }
+        V s0 = acc[0];
+        for (int i = 1; i < NA; i++) s0 += acc[i];
+        sink += xsimd::hadd(s0);
+      }
+      const double t = peak_clock() - t0;
+      if (sink == 12345.0f) best += 0;  // keep the loop
+      best = std::max(best, double(iters) * NA * W * 2 * threads / t * 1e-9);
+    }
+    return best;
+  }
+  static IsaTable table(const char* name, const char* int8_path) {
+    IsaTable t = isa_table_generic();
+    t.name = name;
+    t.linear = linear;
+    t.attention = attention;
+    t.conv2d = conv2d;
+    t.layernorm = layernorm;
+    t.gelu = gelu;
+    t.silu = silu;
+    t.conv_transpose_k_eq_s = conv_transpose_k_eq_s;
+    t.rope2d = rope2d;
+    t.upsample2x_bilinear_ac = upsample2x_bilinear_ac;
+    t.int8_path = int8_path;
+    t.peak_f32_gflops = peak_f32;
+    return t;
+  }
+};
+
+}  // namespace
+}  // namespace kernels
+}  // namespace mut3r

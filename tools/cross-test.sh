@@ -1,0 +1,119 @@
+#!/usr/bin/env bash
+# Kernel variants under test: the x86-64 suite once per instruction-set variant this CPU runs
+# (MUT3R_ISA override), then cross builds for aarch64 and armv7 (armhf) run under qemu-user:
+# aarch64 on a CPU with the dot-product extension (-cpu max: neon-dotprod) and on one without
+# (cortex-a57: neon), armv7 on cortex-a15 (NEON + VFPv4). Under qemu only the tests the
+# kernels decide run: test_kernels (every variant inside), test_golden, test_gating.
+#
+# Packages it needs (Debian):
+#   g++-aarch64-linux-gnu g++-arm-linux-gnueabihf qemu-user
+#   (plus what the native build needs: cmake g++ libxsimd-dev libstb-dev doctest-dev)
+#
+# Usage: tools/cross-test.sh [native|aarch64|armhf]...   (default: all three)
+# Environment: NATIVE_BUILD (default build-isa), AARCH64_BUILD (build-aarch64), ARMHF_BUILD
+# (build-armhf), JOBS (2), NATIVE_TESTS (ctest regex run once per x86 variant).
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+NATIVE_BUILD="${NATIVE_BUILD:-build-isa}"
+AARCH64_BUILD="${AARCH64_BUILD:-build-aarch64}"
+ARMHF_BUILD="${ARMHF_BUILD:-build-armhf}"
+JOBS="${JOBS:-2}"
+NATIVE_TESTS="${NATIVE_TESTS:-^(test_kernels|test_golden|test_gating|test_no_alloc|test_shapes)$}"
+QEMU_TESTS='^(test_kernels|test_golden|test_gating)$'
+STAGES=("$@")
+[ ${#STAGES[@]} -eq 0 ] && STAGES=(native aarch64 armhf)
+
+t_start=$(date +%s)
+stamp() { echo "[cross-test +$(( $(date +%s) - t_start ))s] $*"; }
+want() { local s; for s in "${STAGES[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
+
+for tool in cmake ctest; do
+  command -v "$tool" >/dev/null || { echo "cross-test: $tool not found" >&2; exit 1; }
+done
+
+# The native build converts the golden checkpoints; its converter also serves the cross builds
+# (GGUF files are architecture-independent, and without binfmt_misc an ARM converter could not
+# run from the CTest fixture).
+stamp "native build in $NATIVE_BUILD"
+cmake -S . -B "$NATIVE_BUILD" -DCMAKE_BUILD_TYPE=Release >/dev/null
+cmake --build "$NATIVE_BUILD" -j"$JOBS" >/dev/null
+CONVERT="$NATIVE_BUILD/apps/mut3r_convert"
+
+# Prints the variant lines of test_kernels (variant in use, variants supported, CPU features).
+variants() { "$@" -tc='kernel variants*' | grep '^kernels:' ; }
+
+# Code compiled for one ISA must not be shared with the others through the linker: every
+# variant object may define no weak (mergeable) symbol of its own (all of its code has
+# internal linkage), else the baseline could end up calling an AVX-512 copy of an inline.
+check_isa_objects() {
+  local dir="$1/kernels/CMakeFiles/mut3r_kernels.dir" nm="${2:-nm}" o bad=0 weak
+  command -v "$nm" >/dev/null || { echo "cross-test: $nm not found, skipping the symbol check"; return 0; }
+  for o in "$dir"/isa_*.cpp.o "$dir"/q8_*.cpp.o; do
+    [ -e "$o" ] || continue
+    # Allowed: the exception personality reference, and xsimd's NEON wrappers of the
+    # vreinterpret/vget intrinsics (no instruction of their own, identical in every variant).
+    weak=$("$nm" -C --defined-only "$o" | awk '$2 ~ /^[WVu]$/' |
+           grep -v -e 'DW.ref.__gxx_personality_v0' -e 'xsimd::kernel::wrap::' || true)
+    if [ -n "$weak" ]; then
+      echo "cross-test: $o defines weak symbols (must have internal linkage):" >&2
+      echo "$weak" | head -20 >&2
+      bad=1
+    fi
+  done
+  [ "$bad" = 0 ] && echo "variant objects: no shared weak symbols"
+  return "$bad"
+}
+
+if want native; then
+  stamp "x86-64: variant objects"
+  check_isa_objects "$NATIVE_BUILD"
+  stamp "x86-64: variants"
+  variants "$NATIVE_BUILD/tests/test_kernels"
+  isas=$("$NATIVE_BUILD/tests/test_kernels" -tc='kernel variants*' | sed -n 's/^kernels: variants supported here: //p')
+  for isa in ${isas//,/ }; do
+    stamp "x86-64: MUT3R_ISA=$isa"
+    MUT3R_ISA="$isa" ctest --test-dir "$NATIVE_BUILD" -R "$NATIVE_TESTS" --output-on-failure
+  done
+fi
+
+# cross <build dir> <toolchain> <qemu> <sysroot> <cpu>:<isa list>...
+cross() {
+  local dir="$1" toolchain="$2" qemu="$3" sysroot="$4"
+  shift 4
+  command -v "$qemu" >/dev/null || { echo "cross-test: $qemu not found (package qemu-user)" >&2; exit 1; }
+  stamp "$dir: configure + build ($toolchain)"
+  cmake -S . -B "$dir" -DCMAKE_TOOLCHAIN_FILE="toolchains/$toolchain.cmake" \
+        -DCMAKE_BUILD_TYPE=Release -DMUT3R_BUILD_BENCH=OFF >/dev/null
+  cmake --build "$dir" -j"$JOBS" --target test_kernels test_golden test_gating >/dev/null
+  check_isa_objects "$dir" "$toolchain-nm"
+  mkdir -p "$dir/tests/out"
+  cmake -DCONVERT="$CONVERT" -DDATA="$ROOT/tests/data" -DOUT="$dir/tests/out" \
+        -P tests/convert_golden.cmake
+  local spec cpu isas isa
+  for spec in "$@"; do
+    cpu="${spec%%:*}"
+    isas="${spec#*:}"
+    stamp "$dir: qemu cpu $cpu"
+    QEMU_CPU="$cpu" variants "$qemu" -L "$sysroot" "$dir/tests/test_kernels"
+    for isa in ${isas//,/ }; do
+      stamp "$dir: qemu cpu $cpu, MUT3R_ISA=$isa"
+      # -FS: the golden GGUF fixture was made above by the native converter.
+      QEMU_CPU="$cpu" MUT3R_ISA="$isa" ctest --test-dir "$dir" -R "$QEMU_TESTS" -FS golden_gguf \
+        --output-on-failure
+    done
+  done
+}
+
+if want aarch64; then
+  # test_kernels loops over every variant itself; the engine tests run once per variant.
+  cross "$AARCH64_BUILD" aarch64-linux-gnu qemu-aarch64 /usr/aarch64-linux-gnu \
+        max:neon-dotprod,neon,generic cortex-a57:neon
+fi
+if want armhf; then
+  cross "$ARMHF_BUILD" arm-linux-gnueabihf qemu-arm /usr/arm-linux-gnueabihf \
+        cortex-a15:neon,generic
+fi
+
+stamp "all passed"

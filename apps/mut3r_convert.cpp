@@ -1,45 +1,92 @@
 // mut3r_convert IN.pth OUT.gguf [--type f32]: CUT3R checkpoint to GGUF.
+// mut3r_convert --random PRESET OUT.gguf [--seed S] [--type f32]: a seeded random model of a
+// released (or reduced) architecture, for benchmarks and tests.
 // Exit codes: 0 ok, 1 conversion error, 2 usage error.
+#include <cerrno>
+#include <cstdint>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <string>
+#include <vector>
 
 #include "convert.h"
 
 namespace {
 
 void usage(std::FILE* f) {
+  std::string presets;
+  for (const std::string& p : mut3r::random_model_presets()) presets += "                   " + p + "\n";
   std::fprintf(f,
                "usage: mut3r_convert IN.pth OUT.gguf [--type f32]\n"
+               "       mut3r_convert --random PRESET OUT.gguf [--seed S] [--type f32]\n"
                "\n"
                "Converts a CUT3R checkpoint (torch.save zip) to a GGUF file for the mut3r engine.\n"
                "Only the tensors image-only streaming needs are written; the ray-map encoder,\n"
                "the masked tokens and the DPT aliases are checked and skipped.\n"
                "\n"
-               "  --type f32   weight type (default f32; f16 and q8_0 are not supported yet)\n"
-               "  -h, --help   this text\n"
+               "With --random, writes a model of the preset's architecture with weights drawn\n"
+               "deterministically from the seed (same preset and seed: identical file), scaled\n"
+               "like a trained network's. For benchmarks and tests; its outputs mean nothing.\n"
                "\n"
-               "Exit status: 0 success, 1 conversion error, 2 usage error.\n");
+               "  --random PRESET  one of:\n"
+               "%s"
+               "  --seed S         random seed, a decimal 64-bit unsigned integer (default 0)\n"
+               "  --type f32       weight type (default f32; f16 and q8_0 are not supported yet)\n"
+               "  -h, --help       this text\n"
+               "\n"
+               "Exit status: 0 success, 1 conversion error, 2 usage error.\n",
+               presets.c_str());
+}
+
+int usage_error(const std::string& msg) {
+  if (!msg.empty()) std::fprintf(stderr, "mut3r_convert: %s\n", msg.c_str());
+  usage(stderr);
+  return 2;
+}
+
+// A decimal uint64 with nothing else around it.
+bool parse_u64(const char* s, uint64_t* v) {
+  if (!s || !*s) return false;
+  for (const char* p = s; *p; ++p)
+    if (*p < '0' || *p > '9') return false;
+  errno = 0;
+  char* end = nullptr;
+  const unsigned long long x = std::strtoull(s, &end, 10);
+  if (errno == ERANGE || !end || *end) return false;
+  *v = uint64_t(x);
+  return true;
 }
 
 }  // namespace
 
 int main(int argc, char** argv) {
-  std::string in, out;
+  std::vector<std::string> pos;
   mut3r::ConvertOptions opt;
+  bool random = false, have_seed = false;
+  std::string preset;
+  uint64_t seed = 0;
   for (int i = 1; i < argc; ++i) {
     const char* a = argv[i];
     if (!std::strcmp(a, "-h") || !std::strcmp(a, "--help")) {
       usage(stdout);
       return 0;
     }
-    if (!std::strcmp(a, "--type") || !std::strncmp(a, "--type=", 7)) {
-      const char* v = a[6] == '=' ? a + 7 : (i + 1 < argc ? argv[++i] : nullptr);
-      if (!v) {
-        std::fprintf(stderr, "mut3r_convert: --type needs a value\n");
-        usage(stderr);
-        return 2;
-      }
+    // --opt VALUE or --opt=VALUE.
+    auto value = [&](const char* name, const char** v) {
+      const size_t n = std::strlen(name);
+      if (std::strncmp(a, name, n) != 0) return false;
+      if (a[n] == '=')
+        *v = a + n + 1;
+      else if (a[n] == '\0')
+        *v = i + 1 < argc ? argv[++i] : nullptr;
+      else
+        return false;
+      return true;
+    };
+    const char* v = nullptr;
+    if (value("--type", &v)) {
+      if (!v) return usage_error("--type needs a value");
       if (!std::strcmp(v, "f32")) {
         opt.type = mut3r::GgmlType::f32;
       } else if (!std::strcmp(v, "f16")) {
@@ -47,33 +94,44 @@ int main(int argc, char** argv) {
       } else if (!std::strcmp(v, "q8_0")) {
         opt.type = mut3r::GgmlType::q8_0;
       } else {
-        std::fprintf(stderr, "mut3r_convert: unknown --type '%s' (expected f32)\n", v);
-        usage(stderr);
-        return 2;
+        return usage_error(std::string("unknown --type '") + v + "' (expected f32)");
       }
       continue;
     }
-    if (a[0] == '-' && a[1] != '\0') {
-      std::fprintf(stderr, "mut3r_convert: unknown option '%s'\n", a);
-      usage(stderr);
-      return 2;
+    if (value("--random", &v)) {
+      if (!v) return usage_error("--random needs a preset name");
+      if (random) return usage_error("--random given twice");
+      random = true;
+      preset = v;
+      continue;
     }
-    if (in.empty())
-      in = a;
-    else if (out.empty())
-      out = a;
-    else {
-      std::fprintf(stderr, "mut3r_convert: too many arguments\n");
-      usage(stderr);
-      return 2;
+    if (value("--seed", &v)) {
+      if (!v) return usage_error("--seed needs a value");
+      if (!parse_u64(v, &seed))
+        return usage_error(std::string("bad --seed '") + v +
+                           "' (expected a decimal 64-bit unsigned integer)");
+      have_seed = true;
+      continue;
     }
+    if (a[0] == '-' && a[1] != '\0') return usage_error(std::string("unknown option '") + a + "'");
+    pos.push_back(a);
   }
-  if (in.empty() || out.empty()) {
-    usage(stderr);
-    return 2;
-  }
+
   std::string err, log;
-  const mut3r::Status s = mut3r::convert_checkpoint(in, out, opt, &err, &log);
+  mut3r::Status s;
+  if (random) {
+    if (pos.size() != 1)
+      return usage_error(pos.empty() ? "--random needs an output file" : "too many arguments");
+    bool known = false;
+    for (const std::string& p : mut3r::random_model_presets()) known = known || p == preset;
+    if (!known) return usage_error("unknown preset '" + preset + "'");
+    s = mut3r::write_random_model(preset, pos[0], seed, opt, &err, &log);
+  } else {
+    if (have_seed) return usage_error("--seed is only valid with --random");
+    if (pos.size() > 2) return usage_error("too many arguments");
+    if (pos.size() < 2) return usage_error("");
+    s = mut3r::convert_checkpoint(pos[0], pos[1], opt, &err, &log);
+  }
   std::fputs(log.c_str(), stdout);
   if (s != mut3r::Status::ok) {
     std::fprintf(stderr, "mut3r_convert: %s: %s\n", mut3r::status_name(s), err.c_str());

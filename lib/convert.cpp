@@ -1,6 +1,13 @@
 // CUT3R checkpoint -> GGUF. See convert.h.
 #include "convert.h"
 
+#include <sys/types.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
+#include <cmath>
+#include <cstdio>
 #include <cstring>
 #include <deque>
 #include <map>
@@ -206,6 +213,354 @@ Status convert_checkpoint(const std::string& in_path, const std::string& out_pat
   const Status s = ckpt.open(in_path, err);
   if (s != Status::ok) return s;
   return convert_checkpoint(ckpt, out_path, opt, err, log);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Seeded random models.
+//
+// Each tensor has its own generator, seeded from the model seed and the tensor's GGUF name, so
+// a tensor's values do not depend on the order or presence of the others. The generator is
+// xoshiro256** seeded through splitmix64; normal deviates come from the Box-Muller transform in
+// double precision, rounded to float. Everything is specified here (no std::*_distribution,
+// whose output differs between standard libraries); only libm's log / sin / cos could, in
+// principle, change a last bit on another platform.
+//
+// The distributions aim at a trained network's scale, so activations stay finite and O(1)
+// through every depth (N(m, s^2) is a normal with mean m and standard deviation s):
+//   LayerNorm weights (the rank-1 ".weight" tensors)     1 + N(0, 0.02^2)
+//   every bias                                           N(0, 0.02^2)
+//   Linear weights [out, in]                             N(0, (0.5 / sqrt(in))^2)
+//   Conv2d weights [out, in, k, k]                       N(0, 1 / (in * k * k))
+//   ConvTranspose weights [in, out, k, k] (k = stride)   N(0, 1 / in): each output sums in terms
+//   register_tokens.weight, pose_retriever.mem           N(0, 1): the initial state and memory
+//   pose_token, pose_retriever.masked_token              N(0, 0.02^2)
+
+namespace {
+
+struct RandomPreset {
+  const char* name;
+  const char* constructor;
+  HeadType head;
+  int enc_dim, enc_depth, dec_dim, dec_depth, state_size, mem_size;
+  int dpt_feature, dpt_last, dpt_layers[4];
+};
+
+// The released constructor strings, verbatim from CUT3R's config/linear_224_fixed_16.yaml and
+// config/dpt_512_vary_4_64.yaml.
+const char* const kCtor224 =
+    "ARCroco3DStereo(ARCroco3DStereoConfig(freeze='encoder', state_size=768, state_pe='2d', "
+    "pos_embed='RoPE100', rgb_head=True, pose_head=True,  img_size=(224, 224), "
+    "head_type='linear', output_mode='pts3d+pose', depth_mode=('exp', -inf, inf), "
+    "conf_mode=('exp', 1, inf), pose_mode=('exp', -inf, inf), enc_embed_dim=1024, enc_depth=24, "
+    "enc_num_heads=16, dec_embed_dim=768, dec_depth=12, dec_num_heads=12))";
+const char* const kCtor512 =
+    "ARCroco3DStereo(ARCroco3DStereoConfig(freeze='encoder', state_size=768, state_pe='2d', "
+    "pos_embed='RoPE100', rgb_head=True, pose_head=True, patch_embed_cls='ManyAR_PatchEmbed', "
+    "img_size=(512, 512), head_type='dpt', output_mode='pts3d+pose', depth_mode=('exp', -inf, "
+    "inf), conf_mode=('exp', 1, inf), pose_mode=('exp', -inf, inf), enc_embed_dim=1024, "
+    "enc_depth=24, enc_num_heads=16, dec_embed_dim=768, dec_depth=12, dec_num_heads=12, "
+    "landscape_only=False))";
+// The small versions: same structure and head widths (encoder 64, image stream 64, state
+// stream 48, retriever 128), every other size reduced.
+const char* const kCtorMini224 =
+    "ARCroco3DStereo(ARCroco3DStereoConfig(freeze='encoder', state_size=256, local_mem_size=64, "
+    "state_pe='2d', pos_embed='RoPE100', rgb_head=True, pose_head=True, img_size=(224, 224), "
+    "head_type='linear', output_mode='pts3d+pose', depth_mode=('exp', -inf, inf), "
+    "conf_mode=('exp', 1, inf), pose_mode=('exp', -inf, inf), enc_embed_dim=256, enc_depth=6, "
+    "enc_num_heads=4, dec_embed_dim=192, dec_depth=4, dec_num_heads=3, state_dec_num_heads=4))";
+const char* const kCtorMini512 =
+    "ARCroco3DStereo(ARCroco3DStereoConfig(freeze='encoder', state_size=256, local_mem_size=64, "
+    "state_pe='2d', pos_embed='RoPE100', rgb_head=True, pose_head=True, "
+    "patch_embed_cls='ManyAR_PatchEmbed', img_size=(512, 512), head_type='dpt', "
+    "output_mode='pts3d+pose', depth_mode=('exp', -inf, inf), conf_mode=('exp', 1, inf), "
+    "pose_mode=('exp', -inf, inf), enc_embed_dim=256, enc_depth=6, enc_num_heads=4, "
+    "dec_embed_dim=192, dec_depth=4, dec_num_heads=3, state_dec_num_heads=4, "
+    "landscape_only=False))";
+
+const RandomPreset kPresets[] = {
+    {"cut3r-224-linear", kCtor224, HeadType::linear, 1024, 24, 768, 12, 768, 256, 0, 0, {0, 0, 0, 0}},
+    {"cut3r-512-dpt", kCtor512, HeadType::dpt, 1024, 24, 768, 12, 768, 256, 256, 128,
+     {96, 192, 384, 768}},
+    {"cut3r-mini-224-linear", kCtorMini224, HeadType::linear, 256, 6, 192, 4, 256, 64, 0, 0,
+     {0, 0, 0, 0}},
+    {"cut3r-mini-512-dpt", kCtorMini512, HeadType::dpt, 256, 6, 192, 4, 256, 64, 64, 32,
+     {24, 48, 96, 192}},
+};
+
+const RandomPreset* find_preset(const std::string& name) {
+  for (const RandomPreset& p : kPresets)
+    if (name == p.name) return &p;
+  return nullptr;
+}
+
+std::string preset_list() {
+  std::string s;
+  for (const RandomPreset& p : kPresets) s += std::string(s.empty() ? "" : ", ") + p.name;
+  return s;
+}
+
+uint64_t splitmix64(uint64_t* state) {
+  uint64_t z = (*state += 0x9E3779B97F4A7C15ull);
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+  return z ^ (z >> 31);
+}
+
+uint64_t fnv1a64(const std::string& s) {
+  uint64_t h = 0xCBF29CE484222325ull;
+  for (unsigned char c : s) h = (h ^ c) * 0x100000001B3ull;
+  return h;
+}
+
+class Xoshiro256 {
+ public:
+  explicit Xoshiro256(uint64_t seed) {
+    for (uint64_t& w : s_) w = splitmix64(&seed);
+  }
+  uint64_t next() {
+    const uint64_t r = rotl(s_[1] * 5, 7) * 9;
+    const uint64_t t = s_[1] << 17;
+    s_[2] ^= s_[0];
+    s_[3] ^= s_[1];
+    s_[1] ^= s_[2];
+    s_[0] ^= s_[3];
+    s_[2] ^= t;
+    s_[3] = rotl(s_[3], 45);
+    return r;
+  }
+  // Uniform in (0, 1]: 53 random bits.
+  double uniform() { return double((next() >> 11) + 1) * 0x1.0p-53; }
+
+ private:
+  static uint64_t rotl(uint64_t x, int k) { return (x << k) | (x >> (64 - k)); }
+  uint64_t s_[4];
+};
+
+// out[i] = mean + stddev * N(0, 1), Box-Muller pairs.
+void fill_normal(Xoshiro256* rng, double mean, double stddev, float* out, size_t n) {
+  constexpr double kTwoPi = 6.283185307179586476925286766559;
+  for (size_t i = 0; i < n; i += 2) {
+    const double r = std::sqrt(-2.0 * std::log(rng->uniform()));
+    const double a = kTwoPi * rng->uniform();
+    out[i] = float(mean + stddev * r * std::cos(a));
+    if (i + 1 < n) out[i + 1] = float(mean + stddev * r * std::sin(a));
+  }
+}
+
+bool ends_with(const std::string& s, const char* suffix) {
+  const size_t n = std::strlen(suffix);
+  return s.size() >= n && s.compare(s.size() - n, n, suffix) == 0;
+}
+
+// The rule of the comment above, for one tensor.
+void random_tensor(const std::string& name, const std::vector<int64_t>& shape, uint64_t seed,
+                   float* out, size_t n) {
+  uint64_t mix = seed;
+  Xoshiro256 rng(splitmix64(&mix) ^ fnv1a64(name));
+  double mean = 0.0, sd = 0.02;
+  if (ends_with(name, ".bias")) {
+    sd = 0.02;
+  } else if (name == "register_tokens.weight" || name == "pose_retriever.mem") {
+    sd = 1.0;
+  } else if (name == "pose_token" || name == "pose_retriever.masked_token") {
+    sd = 0.02;
+  } else if (shape.size() == 1) {  // LayerNorm weight
+    mean = 1.0;
+    sd = 0.02;
+  } else if (shape.size() == 2) {  // Linear [out, in]
+    sd = 0.5 / std::sqrt(double(shape[1]));
+  } else if (shape.size() == 4) {
+    const bool transposed = name.find(".act_postprocess.") != std::string::npos &&
+                            ends_with(name, ".1.weight") &&
+                            (name.find(".act_postprocess.0.") != std::string::npos ||
+                             name.find(".act_postprocess.1.") != std::string::npos);
+    const double fan_in =
+        transposed ? double(shape[0]) : double(shape[1]) * double(shape[2]) * double(shape[3]);
+    sd = 1.0 / std::sqrt(fan_in);
+  }
+  fill_normal(&rng, mean, sd, out, n);
+}
+
+size_t numel_of(const std::vector<int64_t>& shape) {
+  size_t n = 1;
+  for (int64_t d : shape) n *= size_t(d);
+  return n;
+}
+
+// Reads the alignment the writer used back from the file.
+uint64_t file_alignment(const GgufFile& f) {
+  const GgufValue* v = f.value("general.alignment");
+  return v && v->kind == GgufValue::u32 && v->u ? v->u : 32;
+}
+
+}  // namespace
+
+std::vector<std::string> random_model_presets() {
+  std::vector<std::string> v;
+  for (const RandomPreset& p : kPresets) v.push_back(p.name);
+  return v;
+}
+
+Status random_model_checkpoint(const std::string& preset, std::string* constructor,
+                               std::vector<CheckpointTensorInfo>* tensors, std::string* err) {
+  const RandomPreset* p = find_preset(preset);
+  if (!p) {
+    set_err(err, "unknown preset '" + preset + "' (expected one of: " + preset_list() + ")");
+    return Status::invalid_argument;
+  }
+  // The dimensions expected_tensors() reads; head counts are the constructor's business.
+  ModelConfig c;
+  c.patch_size = 16;
+  c.mlp_ratio = 4;
+  c.enc_dim = p->enc_dim;
+  c.enc_depth = p->enc_depth;
+  c.dec_dim = p->dec_dim;
+  c.dec_depth = p->dec_depth;
+  c.state_size = p->state_size;
+  c.mem_size = p->mem_size;
+  c.mem_dim = 2 * p->dec_dim;
+  c.mem_depth = 2;
+  c.head_type = p->head;
+  c.final_transform_blocks = 2;
+  c.pose_mlp_hidden = 4 * p->dec_dim;
+  c.linear_hidden = 4 * p->dec_dim;
+  c.dpt_feature_dim = p->dpt_feature;
+  c.dpt_last_dim = p->dpt_last;
+  for (int i = 0; i < 4; ++i) c.dpt_layer_dims[i] = p->dpt_layers[i];
+  tensors->clear();
+  for (const TensorSpec& t : expected_tensors(c))
+    tensors->push_back(CheckpointTensorInfo{torch_name_from_gguf(t.name), t.shape});
+  *constructor = p->constructor;
+  return Status::ok;
+}
+
+namespace {
+
+Status random_plan(const std::string& preset, const std::string& ctor_override,
+                   ConversionPlan* plan, std::string* used_ctor, std::string* err) {
+  std::string ctor;
+  std::vector<CheckpointTensorInfo> infos;
+  Status s = random_model_checkpoint(preset, &ctor, &infos, err);
+  if (s != Status::ok) return s;
+  if (!ctor_override.empty()) ctor = ctor_override;
+  if (used_ctor) *used_ctor = ctor;
+  return plan_conversion(infos, ctor, plan, err);
+}
+
+}  // namespace
+
+Status random_model_config(const std::string& preset, ModelConfig* cfg, std::string* err,
+                           ConversionPlan* plan) {
+  ConversionPlan p;
+  const Status s = random_plan(preset, "", &p, nullptr, err);
+  if (s != Status::ok) return s;
+  *cfg = p.cfg;
+  if (plan) *plan = std::move(p);
+  return Status::ok;
+}
+
+// The writer needs every tensor's bytes when write() is called. To keep one tensor in memory
+// instead of the model, the file is written twice: first by GgufWriter with all tensors
+// pointing at one zero buffer (this lays out the header and the aligned data section), then
+// the data section is overwritten in place, tensor by tensor, as each is generated. Both
+// passes go to out_path + ".rand", renamed to out_path at the end.
+Status write_random_model(const std::string& preset, const std::string& out_path, uint64_t seed,
+                          const ConvertOptions& opt, std::string* err, std::string* log) {
+  if (opt.type != GgmlType::f32) {
+    set_err(err, std::string("weight type ") + ggml_type_name(opt.type) +
+                     " is not supported yet (only f32)");
+    return Status::unsupported;
+  }
+  std::string lg = "preset: " + preset + ", seed " + std::to_string(seed) + "\n";
+  ConversionPlan plan;
+  std::string ctor;
+  Status s = random_plan(preset, opt.constructor, &plan, &ctor, err);
+  if (s != Status::ok) {
+    if (log) *log = lg;
+    return s;
+  }
+  lg += "constructor: " + ctor + "\n";
+  lg += "config: " + describe_config(plan.cfg) + "\n";
+
+  size_t max_numel = 0, bytes = 0;
+  for (const ConversionPlan::Entry& e : plan.tensors) {
+    max_numel = std::max(max_numel, numel_of(e.shape));
+    bytes += numel_of(e.shape) * 4;
+  }
+  std::vector<float> buf(max_numel, 0.0f);
+
+  const std::string tmp = out_path + ".rand";
+  {
+    GgufWriter w;
+    config_to_gguf(plan.cfg, &w);
+    w.set_str("general.name", opt.name.empty() ? file_stem(out_path) : opt.name);
+    w.set_str("cut3r.random_preset", preset);
+    w.set_str("cut3r.random_seed", std::to_string(seed));
+    for (const ConversionPlan::Entry& e : plan.tensors)
+      w.add_tensor(e.gguf_name, GgmlType::f32, e.shape, buf.data(), numel_of(e.shape) * 4);
+    s = w.write(tmp, err);
+    if (s != Status::ok) {
+      if (log) *log = lg;
+      return s;
+    }
+  }
+  auto fail_io = [&](const std::string& m) {
+    std::remove(tmp.c_str());
+    set_err(err, m);
+    if (log) *log = lg;
+    return Status::io_error;
+  };
+
+  // Where the data section starts, and each tensor's offset in it, as the writer laid them out.
+  std::vector<uint64_t> offsets;
+  uint64_t data_start = 0;
+  {
+    GgufFile f;
+    std::string e;
+    if (f.open(tmp, &e) != Status::ok) return fail_io("cannot reopen '" + tmp + "': " + e);
+    const std::vector<GgufTensor>& ts = f.tensors();
+    if (ts.size() != plan.tensors.size() || ts.empty())
+      return fail_io("'" + tmp + "' does not hold the tensors just written");
+    const uint64_t align = file_alignment(f);
+    const uint8_t* first = static_cast<const uint8_t*>(ts.front().data);
+    for (size_t i = 0; i < ts.size(); ++i) {
+      if (ts[i].name != plan.tensors[i].gguf_name || ts[i].nbytes != numel_of(ts[i].shape) * 4)
+        return fail_io("'" + tmp + "': unexpected layout at tensor '" + ts[i].name + "'");
+      offsets.push_back(uint64_t(static_cast<const uint8_t*>(ts[i].data) - first));
+    }
+    const uint64_t data_bytes =
+        offsets.back() + (ts.back().nbytes + align - 1) / align * align;
+    if (data_bytes > f.size_bytes())
+      return fail_io("'" + tmp + "': data section larger than the file");
+    data_start = f.size_bytes() - data_bytes;
+  }
+
+  std::FILE* f = std::fopen(tmp.c_str(), "r+b");
+  if (!f) return fail_io("cannot open '" + tmp + "': " + std::strerror(errno));
+  bool ok = true;
+  for (size_t i = 0; ok && i < plan.tensors.size(); ++i) {
+    const ConversionPlan::Entry& e = plan.tensors[i];
+    const size_t n = numel_of(e.shape);
+    random_tensor(e.gguf_name, e.shape, seed, buf.data(), n);
+    const uint64_t at = data_start + offsets[i];
+    if (uint64_t(off_t(at)) != at || off_t(at) < 0) {
+      std::fclose(f);
+      return fail_io("'" + tmp + "' is too large for this platform's file offsets");
+    }
+    ok = fseeko(f, off_t(at), SEEK_SET) == 0 &&
+         std::fwrite(buf.data(), sizeof(float), n, f) == n;
+  }
+  ok = ok && std::fflush(f) == 0 && fsync(fileno(f)) == 0;
+  const int saved = errno;
+  ok = std::fclose(f) == 0 && ok;
+  if (!ok)
+    return fail_io("cannot write '" + tmp + "': " + std::strerror(saved ? saved : EIO));
+  if (std::rename(tmp.c_str(), out_path.c_str()) != 0)
+    return fail_io("cannot rename '" + tmp + "' to '" + out_path + "': " + std::strerror(errno));
+  lg += "wrote " + std::to_string(plan.tensors.size()) + " tensors (" + std::to_string(bytes) +
+        " bytes of f32, random, seed " + std::to_string(seed) + ") to " + out_path + "\n";
+  if (log) *log = lg;
+  return Status::ok;
 }
 
 }  // namespace mut3r

@@ -57,4 +57,40 @@ Status convert_checkpoint(const std::string& in_path, const std::string& out_pat
 // One-line summaries, for logs.
 std::string describe_config(const ModelConfig& cfg);
 
+// ---------------------------------------------------------------------------------------------
+// Seeded random models of the released architectures, for benchmarks and tests.
+//
+// Presets:
+//   cut3r-224-linear       the released 224 linear checkpoint's architecture
+//   cut3r-512-dpt          the released 512 DPT checkpoint's architecture
+//   cut3r-mini-224-linear  the same structure, small: encoder 256 x 6 (4 heads), decoder 192 x 4
+//   cut3r-mini-512-dpt     (3 heads; state stream 4 heads), state 256, memory 64, DPT 64/32/
+//                          24,48,96,192. Head widths are the released ones (64, 48, 128).
+// The full presets use the released constructor strings verbatim (state_dec_num_heads and
+// local_mem_size absent: 16 and 256).
+
+// The preset names, in the order above.
+std::vector<std::string> random_model_presets();
+
+// The preset's constructor string and the torch-named tensor shapes of its checkpoint (the
+// image-only tensors; the ray-map encoder and aliases are not synthesised).
+Status random_model_checkpoint(const std::string& preset, std::string* constructor,
+                               std::vector<CheckpointTensorInfo>* tensors, std::string* err);
+
+// The preset's config, derived exactly as the converter derives a checkpoint's: from the
+// synthesised shapes and the constructor string, through plan_conversion(). `plan` (optional)
+// receives the whole plan. invalid_argument for an unknown preset.
+Status random_model_config(const std::string& preset, ModelConfig* cfg, std::string* err,
+                           ConversionPlan* plan = nullptr);
+
+// Writes a GGUF model of the preset with weights drawn deterministically from `seed` (the
+// same preset, seed and options give a byte-identical file on every run; see convert.cpp for
+// the distributions). Metadata as a converted checkpoint, plus cut3r.random_preset and
+// cut3r.random_seed (decimal string). opt.type must be f32; opt.name sets general.name
+// (default: the output file's stem); opt.constructor, if set, replaces the preset's constructor
+// string (the shapes stay the preset's). The file is written atomically, one tensor in memory
+// at a time (peak memory is the largest tensor, not the model). `log` as convert_checkpoint.
+Status write_random_model(const std::string& preset, const std::string& out_path, uint64_t seed,
+                          const ConvertOptions& opt, std::string* err, std::string* log);
+
 }  // namespace mut3r

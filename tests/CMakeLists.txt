@@ -33,6 +33,9 @@ mut3r_test(test_convert test_convert.cpp)
 target_link_libraries(test_convert PRIVATE mut3r_pth)
 set_tests_properties(test_convert PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
+mut3r_test(test_random_model test_random_model.cpp)
+target_link_libraries(test_random_model PRIVATE mut3r_pth)
+
 mut3r_test(test_golden test_golden.cpp)
 set_tests_properties(test_golden PROPERTIES FIXTURES_REQUIRED golden_gguf)
 

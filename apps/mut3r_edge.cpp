@@ -19,6 +19,7 @@
 #include <string>
 #include <vector>
 
+#include "kernels.h"
 #include "mut3r/image.h"
 #include "mut3r/io.h"
 #include "mut3r/mut3r.h"
@@ -61,6 +62,8 @@ void print_usage(FILE* f) {
           "                      else the model's training size. All frames must preprocess to\n"
           "                      the size of the first.\n"
           "  --threads N         compute threads (0 = default)\n"
+          "  --isa NAME          kernel variant: generic, avx2, avx512, neon, neon-dotprod, or\n"
+          "                      best (default; also set by the MUT3R_ISA environment variable)\n"
           "  --conf-thr X        keep a pixel in points.ply if conf_self > X (default 1.5)\n"
           "  --npy               also write every model output of frame t as\n"
           "                      OUTDIR/<ttt>_<key>.npy (float32, CUT3R's shapes)\n"
@@ -132,6 +135,7 @@ struct Options {
   bool has_long_side = false;
   int long_side = 0;
   int threads = 0;
+  std::string isa;
   float conf_thr = 1.5f;
   bool npy = false;
   bool no_gate = false;
@@ -193,6 +197,12 @@ Options parse_args(int argc, char** argv) {
       if (!parse_int(v, 1, 1 << 16, &o.long_side))
         usage_error("bad --long-side '" + v + "': expected a positive integer");
       o.has_long_side = true;
+    } else if (name == "--isa") {
+      o.isa = value();
+      const char* why = nullptr;
+      if (!mut3r::kernels::set_isa(o.isa.c_str(), &why))
+        usage_error("bad --isa '" + o.isa + "': " + (why ? why : "unknown variant") +
+                    " (this machine runs: " + mut3r::kernels::isa_supported() + ")");
     } else if (name == "--threads") {
       std::string v = value();
       if (!parse_int(v, 0, 4096, &o.threads))
@@ -638,6 +648,7 @@ int run(const Options& o) {
             st_step.mean(), st_step.min, st_step.max);
     fprintf(stderr, "  write outputs    mean %8.1f ms  min %8.1f ms  max %8.1f ms\n",
             st_write.mean(), st_write.min, st_write.max);
+    fprintf(stderr, "  kernels %s, %d threads\n", mut3r::kernels::isa_name(), mut3r::kernels::max_threads());
     fprintf(stderr, "  arena %zu bytes (%.1f MiB), weights %zu bytes, peak RSS %.1f MiB\n",
             stream.arena_bytes(), double(stream.arena_bytes()) / (1024.0 * 1024.0),
             model.weight_bytes(), peak_rss_mib());

@@ -287,7 +287,7 @@ class Unpickler {
     return push(o);
   }
   bool memo_put(uint64_t key) {
-    Obj* o;
+    Obj* o = nullptr;
     if (!top(&o)) return false;
     if (memo_.size() >= kMaxMemo && !memo_.count(key)) return fail("too many memo entries");
     memo_[key] = o;

@@ -421,6 +421,7 @@ TEST_CASE("cli: help and usage errors") {
               "--beta");
   check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--gates", "self,bogus", "f.png"}, d), 2,
               "--gates");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--isa", "bogus", "f.png"}, d), 2, "--isa");
 }
 
 TEST_CASE("cli: missing model file") {

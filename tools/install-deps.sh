@@ -1,7 +1,12 @@
 #!/usr/bin/env bash
 # Installs the Debian 12 packages mut3r builds with. Idempotent; uses sudo when not root.
+#   tools/install-deps.sh          native build and tests
+#   tools/install-deps.sh --cross  also the ARM cross compilers and qemu-user
 set -euo pipefail
 pkgs=(build-essential cmake libomp-dev libxsimd-dev libstb-dev doctest-dev)
+if [ "${1:-}" = "--cross" ]; then
+  pkgs+=(g++-aarch64-linux-gnu g++-arm-linux-gnueabihf qemu-user)
+fi
 missing=()
 for p in "${pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

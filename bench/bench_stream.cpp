@@ -177,7 +177,7 @@ void check_macs() {
             {"512 DPT, 512x288", mut3r::HeadType::dpt, 288, 512, 615.8}};
   std::printf("MAC formulas vs the architecture reference (section 11.2, frame t >= 1):\n");
   for (const C& c : cs) {
-    const double g = double(bench::frame_macs(bench::released_config(c.head), c.H, c.W, false)) * 1e-9;
+    const double g = double(bench::frame_macs(mut3r::released_model_config(c.head), c.H, c.W, false)) * 1e-9;
     const bool ok = std::fabs(g - c.doc_g) <= 0.05 + 1e-9;
     std::printf("  %-22s %8.2f GMAC (doc %.1f) %s\n", c.what, g, c.doc_g, ok ? "ok" : "MISMATCH");
   }

@@ -79,40 +79,5 @@ FrameMacs frame_mac_breakdown(const ModelConfig& c, int H, int W, bool two_pass,
   return m;
 }
 
-ModelConfig released_config(HeadType head) {
-  ModelConfig c;
-  c.patch_size = 16;
-  c.enc_dim = 1024;
-  c.enc_depth = 24;
-  c.enc_heads = 16;
-  c.dec_dim = 768;
-  c.dec_depth = 12;
-  c.dec_heads = 12;
-  c.state_heads = 16;
-  c.state_size = 768;
-  c.state_pos_width = 28;
-  c.mem_size = 256;
-  c.mem_dim = 1536;
-  c.mem_heads = 12;
-  c.mem_depth = 2;
-  c.mlp_ratio = 4;
-  c.head_type = head;
-  c.final_transform_blocks = 2;
-  c.final_transform_heads = 12;
-  c.pose_mlp_hidden = 3072;
-  if (head == HeadType::linear) {
-    c.linear_hidden = 3072;
-    c.train_size = 224;
-  } else {
-    c.dpt_feature_dim = 256;
-    c.dpt_last_dim = 128;
-    c.dpt_layer_dims[0] = 96;
-    c.dpt_layer_dims[1] = 192;
-    c.dpt_layer_dims[2] = 384;
-    c.dpt_layer_dims[3] = 768;
-    c.train_size = 512;
-  }
-  return c;
-}
 
 }  // namespace bench

@@ -43,7 +43,5 @@ inline uint64_t frame_macs(const mut3r::ModelConfig& cfg, int H, int W, bool two
 // One DPT adapter (act_postprocess .. head.4) with out_ch output channels.
 uint64_t dpt_adapter_macs(const mut3r::ModelConfig& cfg, int H, int W, int out_ch);
 
-// The released architectures (architecture reference, section 0.2), for checking the formulas.
-mut3r::ModelConfig released_config(mut3r::HeadType head);
 
 }  // namespace bench

@@ -16,10 +16,12 @@
 
 #include "convert.h"
 #include "gguf.h"
+#include "test_util.h"
 #include "mut3r/mut3r.h"
 #include "mut3r/model_config.h"
 
 using namespace mut3r;
+using test::check_same_config;
 
 namespace {
 
@@ -39,40 +41,8 @@ int run(const std::string& cmd) {
   return WIFEXITED(rc) ? WEXITSTATUS(rc) : -1;
 }
 
-// The released architectures, by hand from the architecture doc (section 0.2 and 10).
-ModelConfig released(HeadType head) {
-  ModelConfig c;
-  c.enc_dim = 1024;
-  c.enc_depth = 24;
-  c.enc_heads = 16;
-  c.dec_dim = 768;
-  c.dec_depth = 12;
-  c.dec_heads = 12;
-  c.state_heads = 16;
-  c.state_size = 768;
-  c.state_pos_width = 28;
-  c.mem_size = 256;
-  c.mem_dim = 1536;
-  c.mem_heads = 12;
-  c.mem_depth = 2;
-  c.head_type = head;
-  c.final_transform_blocks = 2;
-  c.final_transform_heads = 12;
-  c.pose_mlp_hidden = 3072;
-  if (head == HeadType::linear) {
-    c.linear_hidden = 3072;
-    c.train_size = 224;
-  } else {
-    c.dpt_feature_dim = 256;
-    c.dpt_last_dim = 128;
-    c.dpt_layer_dims[0] = 96;
-    c.dpt_layer_dims[1] = 192;
-    c.dpt_layer_dims[2] = 384;
-    c.dpt_layer_dims[3] = 768;
-    c.train_size = 512;
-  }
-  return c;
-}
+// The released architectures (stated by hand in the library, from the architecture reference).
+ModelConfig released(HeadType head) { return released_model_config(head); }
 
 // The mini presets, as convert.h describes them.
 ModelConfig mini(HeadType head) {
@@ -109,35 +79,6 @@ ModelConfig mini(HeadType head) {
   return c;
 }
 
-void check_same_config(const ModelConfig& a, const ModelConfig& b) {
-  CHECK(a.patch_size == b.patch_size);
-  CHECK(a.enc_dim == b.enc_dim);
-  CHECK(a.enc_depth == b.enc_depth);
-  CHECK(a.enc_heads == b.enc_heads);
-  CHECK(a.dec_dim == b.dec_dim);
-  CHECK(a.dec_depth == b.dec_depth);
-  CHECK(a.dec_heads == b.dec_heads);
-  CHECK(a.state_heads == b.state_heads);
-  CHECK(a.state_size == b.state_size);
-  CHECK(a.state_pos_width == b.state_pos_width);
-  CHECK(a.mem_size == b.mem_size);
-  CHECK(a.mem_dim == b.mem_dim);
-  CHECK(a.mem_heads == b.mem_heads);
-  CHECK(a.mem_depth == b.mem_depth);
-  CHECK(a.mlp_ratio == b.mlp_ratio);
-  CHECK(a.rope_base == b.rope_base);
-  CHECK(a.rope_f0 == b.rope_f0);
-  CHECK(a.ln_eps == b.ln_eps);
-  CHECK(a.head_type == b.head_type);
-  CHECK(a.final_transform_blocks == b.final_transform_blocks);
-  CHECK(a.final_transform_heads == b.final_transform_heads);
-  CHECK(a.pose_mlp_hidden == b.pose_mlp_hidden);
-  CHECK(a.linear_hidden == b.linear_hidden);
-  CHECK(a.dpt_feature_dim == b.dpt_feature_dim);
-  CHECK(a.dpt_last_dim == b.dpt_last_dim);
-  for (int k = 0; k < 4; ++k) CHECK(a.dpt_layer_dims[k] == b.dpt_layer_dims[k]);
-  CHECK(a.train_size == b.train_size);
-}
 
 struct PresetCase {
   std::string name;

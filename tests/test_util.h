@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "mut3r/io.h"
+#include "mut3r/model_config.h"
 
 namespace test {
 
@@ -64,6 +65,37 @@ inline void check_abs(const std::string& what, const float* a, const std::vector
   const Diff d = diff(a, ref.data(), n);
   CHECK_MESSAGE(d.finite, what << ": non-finite values");
   CHECK_MESSAGE(d.max_abs <= tol, what << ": max|diff| " << d.max_abs << " > " << tol);
+}
+
+// Every field of two configs is equal.
+inline void check_same_config(const mut3r::ModelConfig& a, const mut3r::ModelConfig& b) {
+  CHECK(a.patch_size == b.patch_size);
+  CHECK(a.enc_dim == b.enc_dim);
+  CHECK(a.enc_depth == b.enc_depth);
+  CHECK(a.enc_heads == b.enc_heads);
+  CHECK(a.dec_dim == b.dec_dim);
+  CHECK(a.dec_depth == b.dec_depth);
+  CHECK(a.dec_heads == b.dec_heads);
+  CHECK(a.state_heads == b.state_heads);
+  CHECK(a.state_size == b.state_size);
+  CHECK(a.state_pos_width == b.state_pos_width);
+  CHECK(a.mem_size == b.mem_size);
+  CHECK(a.mem_dim == b.mem_dim);
+  CHECK(a.mem_heads == b.mem_heads);
+  CHECK(a.mem_depth == b.mem_depth);
+  CHECK(a.mlp_ratio == b.mlp_ratio);
+  CHECK(a.rope_base == b.rope_base);
+  CHECK(a.rope_f0 == b.rope_f0);
+  CHECK(a.ln_eps == b.ln_eps);
+  CHECK(a.head_type == b.head_type);
+  CHECK(a.final_transform_blocks == b.final_transform_blocks);
+  CHECK(a.final_transform_heads == b.final_transform_heads);
+  CHECK(a.pose_mlp_hidden == b.pose_mlp_hidden);
+  CHECK(a.linear_hidden == b.linear_hidden);
+  CHECK(a.dpt_feature_dim == b.dpt_feature_dim);
+  CHECK(a.dpt_last_dim == b.dpt_last_dim);
+  for (int k = 0; k < 4; ++k) CHECK(a.dpt_layer_dims[k] == b.dpt_layer_dims[k]);
+  CHECK(a.train_size == b.train_size);
 }
 
 }  // namespace test

@@ -98,4 +98,8 @@ std::vector<TensorSpec> unused_tensors(const ModelConfig& cfg, int ray_enc_depth
 // Inverse of gguf_name_from_torch for the names of expected_tensors().
 std::string torch_name_from_gguf(const std::string& gguf_name);
 
+// The architecture of the released checkpoints: HeadType::linear = cut3r_224_linear_4,
+// HeadType::dpt = cut3r_512_dpt_4_64 (training size 224 / 512).
+ModelConfig released_model_config(HeadType head);
+
 }  // namespace mut3r

@@ -3,7 +3,7 @@
 // path multiplies with vmull_s8 (no dot-product instructions needed).
 #include "simd_body.h"
 #include "q8_body.h"
-#include "arm_helpers.h"
+#include "arm_common.h"
 
 namespace mut3r {
 namespace kernels {

@@ -3,7 +3,7 @@
 // SDOT (vdotq_s32).
 #include "simd_body.h"
 #include "q8_body.h"
-#include "arm_helpers.h"
+#include "arm_common.h"
 
 namespace mut3r {
 namespace kernels {

@@ -2,7 +2,7 @@
 #include "simd_body.h"
 #include "q8_body.h"
 #include "q8_x86.h"
-#include "x86_helpers.h"
+#include "x86_common.h"
 
 namespace mut3r {
 namespace kernels {

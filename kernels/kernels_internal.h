@@ -1,4 +1,4 @@
-// Helpers shared by kernel implementations (not part of the public kernel API).
+// Declarations shared by the kernel implementations (not part of the public kernel API).
 #pragma once
 
 #include <cstdint>

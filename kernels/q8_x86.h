@@ -8,7 +8,7 @@
 #include <cstdint>
 #include <cstring>
 
-#include "x86_helpers.h"
+#include "x86_common.h"
 
 namespace mut3r {
 namespace kernels {

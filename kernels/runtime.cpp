@@ -1,4 +1,4 @@
-// Thread control and fp16 helpers shared by all kernels.
+// Thread control and fp16 conversions shared by all kernels.
 #include <cstdint>
 #include <cstring>
 

@@ -510,8 +510,8 @@ struct Body {
       alignas(64) float row[4096 + 16];  // the vertically blended input row
       int64_t lo, hi;
       split_range(int64_t(C) * Ho, team_id(), team_size(), 1, &lo, &hi);
-      for (int64_t task = lo; task < hi; task++) {
-        const int c = int(task / Ho), oy = int(task % Ho);
+      for (int64_t item = lo; item < hi; item++) {  // one output row of one channel
+        const int c = int(item / Ho), oy = int(item % Ho);
         const float fy = sy * float(oy);
         const int y0 = std::min(int(fy), h - 1), y1 = std::min(y0 + 1, h - 1);
         const float ly1 = fy - float(y0), ly0 = 1.0f - ly1;
@@ -625,8 +625,8 @@ struct Body {
       split_range(int64_t(a.n_heads) * nqb, t, nt, 1, &lo, &hi);
       int cur = -1;
       const V vscale(a.scale), veps(a.pair_eps), vbeta(a.pair_beta), one(1.0f);
-      for (int64_t task = lo; task < hi; task++) {
-        const int h = int(task / nqb), qb = int(task % nqb);
+      for (int64_t item = lo; item < hi; item++) {  // (head, block of BQ queries)
+        const int h = int(item / nqb), qb = int(item % nqb);
         if (h != cur) {  // K^T of this head, key blocks [hd][BK], padded keys zero
           for (int kbk = 0; kbk < nkb; kbk++) {
             float* dst = kt + size_t(kbk) * hd * BK;

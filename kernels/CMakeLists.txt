@@ -1,5 +1,5 @@
 # mut3r_kernels: the scalar references (*_generic.cpp), the dispatcher, and one source per
-# instruction-set variant compiled with that variant's flags (never -march=native). Which
+# instruction-set variant compiled with that variant's flags (never the build host's own -march). Which
 # variant runs is decided at run time from the CPU's features (dispatch.cpp).
 option(MUT3R_SIMD "Build the hand-vectorised ISA variants (xsimd + intrinsics)" ON)
 

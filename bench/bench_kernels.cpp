@@ -52,6 +52,23 @@ double best_seconds(F&& f) {
   return best;
 }
 
+// Best times of f and g measured alternately, so that both see the same machine load: their
+// ratio holds even when other work shares the cores.
+template <class F, class G>
+void best_seconds_interleaved(F&& f, G&& g, double* tf, double* tg) {
+  f();
+  g();
+  *tf = *tg = 1e30;
+  for (int i = 0; i < g_reps; i++) {
+    auto t0 = clk::now();
+    f();
+    *tf = std::min(*tf, std::chrono::duration<double>(clk::now() - t0).count());
+    t0 = clk::now();
+    g();
+    *tg = std::min(*tg, std::chrono::duration<double>(clk::now() - t0).count());
+  }
+}
+
 double g_peak_f32 = 0, g_peak_int8 = 0;
 
 bool want(const char* only, const char* what) { return !only || std::strcmp(only, what) == 0; }
@@ -150,13 +167,19 @@ void bench_linear(const char* only) {
 
 void bench_attention(const char* only) {
   if (!want(only, "attention")) return;
-  std::printf("\nattention (n_q x n_k, heads x d)        ms  GFLOP/s  %%peak   (4 n_q n_k d per head)\n");
-  struct A { int nq, nk, heads, hd; bool gated; const char* what; };
+  std::printf("\nattention (n_q x n_k, heads x d)            ms  GFLOP/s  %%peak   (4 n_q n_k d per head)\n");
+  enum Gating { kNone, kGates, kGatesProbe };
+  struct A { int nq, nk, heads, hd; Gating gating; const char* what; };
   const A shapes[] = {
-      {197, 197, 12, 64, false, "224 dec self"}, {197, 197, 16, 64, false, "224 enc self"},
-      {769, 769, 12, 64, false, "512 dec self"}, {769, 769, 12, 64, true, "512 dec self, gated+probe"},
-      {768, 768, 16, 64, false, "512 enc self"}, {768, 768, 16, 48, false, "16 x 48 heads"},
-      {768, 769, 12, 64, false, "512 cross"},    {256, 769, 12, 128, false, "memory, d 128"},
+      {197, 197, 12, 64, kNone, "224 dec self"},
+      {197, 197, 16, 64, kNone, "224 enc self"},
+      {769, 769, 12, 64, kNone, "512 dec self"},
+      {769, 769, 12, 64, kGates, "512 dec self, 3 gates"},
+      {769, 769, 12, 64, kGatesProbe, "512 dec self, 3 gates+probe"},
+      {768, 768, 16, 64, kNone, "512 enc self"},
+      {768, 768, 16, 48, kNone, "16 x 48 heads"},
+      {768, 769, 12, 64, kNone, "512 cross"},
+      {256, 769, 12, 128, kNone, "memory, d 128"},
   };
   for (const A& a : shapes) {
     const int C = a.heads * a.hd, n = std::max(a.nq, a.nk);
@@ -175,18 +198,28 @@ void bench_attention(const char* only) {
     args.out = o.data(); args.ldo = C;
     args.scale = 1.0f / std::sqrt(float(a.hd));
     args.scratch = scratch.data();
-    if (a.gated) {  // every MUT3R option at once: key bias, pairwise gate, row scale, probe
+    if (a.gating != kNone) {  // every MUT3R gate at once: key bias, pairwise gate, row scale
       args.key_bias = bias.data();
       args.pair_g = g.data();
       args.pair_beta = 1.0f;
       args.row_scale = rs.data();
-      args.key_prob_sum = psum.data();
     }
-    const double t = best_seconds([&] { k::attention(args); });
+    if (a.gating == kGatesProbe) args.key_prob_sum = psum.data();  // streaming mode's combination
+    double t = 0, t_plain = 0;
+    if (a.gating == kNone) {
+      t = best_seconds([&] { k::attention(args); });
+    } else {  // the same shape without gating, interleaved: the cost of the gates as a ratio
+      k::AttentionArgs plain = args;
+      plain.key_bias = plain.pair_g = plain.row_scale = nullptr;
+      plain.key_prob_sum = nullptr;
+      best_seconds_interleaved([&] { k::attention(plain); }, [&] { k::attention(args); }, &t_plain, &t);
+    }
     const double gf = 4.0 * a.nq * a.nk * a.hd * a.heads / t * 1e-9;
     char name[80];
     std::snprintf(name, sizeof name, "%3d x %3d, %2d x %3d %s", a.nq, a.nk, a.heads, a.hd, a.what);
-    std::printf("%-36s %8.2f %8.1f %5.0f%%\n", name, t * 1e3, gf, 100.0 * gf / g_peak_f32);
+    std::printf("%-40s %8.2f %8.1f %5.0f%%", name, t * 1e3, gf, 100.0 * gf / g_peak_f32);
+    if (a.gating != kNone) std::printf("   %.3fx ungated (%.2f ms, interleaved)", t / t_plain, t_plain * 1e3);
+    std::printf("\n");
   }
 }
 

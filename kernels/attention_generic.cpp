@@ -22,9 +22,9 @@ size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int
   const size_t generic = T * size_t(n_k) * 2;
   // Vector variants (blocks of at most 8 queries x 64 keys), per thread: K^T of one head,
   // the score block, the output block, the block's logits for the probe, padded key bias,
-  // gate and per-key sums, and alignment slack.
+  // gate and per-key sums, the block maxima (key blocks of at least 4) and alignment slack.
   const size_t nkp = size_t(n_k) + 64, hd = size_t(head_dim);
-  const size_t simd = T * (nkp * hd + 8 * 64 + 8 * hd + 8 * nkp + 3 * nkp + 7 * 16);
+  const size_t simd = T * (nkp * hd + 8 * 64 + 8 * hd + 8 * nkp + 3 * nkp + 8 * (nkp / 4) + 8 * 16);
   return std::max(generic, simd);
 }
 

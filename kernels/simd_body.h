@@ -584,7 +584,8 @@ struct Body {
 
   static size_t att_thread_floats(int n_k, int hd) {
     const size_t nkp = size_t((n_k + BK - 1) / BK) * BK;
-    return nkp * size_t(hd) + size_t(BQ) * BK + size_t(BQ) * hd + size_t(BQ) * nkp + 3 * nkp + 7 * 16;
+    return nkp * size_t(hd) + size_t(BQ) * BK + size_t(BQ) * hd + size_t(BQ) * nkp + 3 * nkp +
+           size_t(BQ) * (nkp / BK) + 8 * 16;
   }
 
   static void attention(const AttentionArgs& a) {
@@ -616,6 +617,7 @@ struct Body {
       float* kbias = align16(lg + size_t(BQ) * nkp);
       float* gpad = align16(kbias + nkp);
       float* ps = align16(gpad + nkp);
+      float* mblk = align16(ps + nkp);  // [BQ][nkb] running max when each key block was seen
       for (int kk = 0; kk < nkp; kk++) {
         kbias[kk] = kk < nk ? (a.key_bias ? a.key_bias[kk] : 0.0f) : -INFINITY;
         gpad[kk] = kk < nk && a.pair_g ? a.pair_g[kk] : 0.0f;
@@ -672,7 +674,7 @@ struct Body {
             const float m = std::max(mrow[i], Tr::hmax(mx));
             alpha[i] = m == mrow[i] ? 1.0f : std::exp(mrow[i] - m);  // max unchanged: no rescale
             mrow[i] = m;
-            if (probe) std::memcpy(lg + size_t(i) * nkp + key0, s + i * BK, sizeof(float) * BK);
+            if (probe) mblk[i * nkb + kbk] = m;
             V sum(0.0f);
             const V vm(m);
             for (int v = 0; v < BKV; v++) {
@@ -680,6 +682,7 @@ struct Body {
               if (pair_mul)
                 e *= xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + key0 + v * W));
               e.store_aligned(s + i * BK + v * W);
+              if (probe) e.store_aligned(lg + size_t(i) * nkp + key0 + v * W);
               sum += e;
             }
             lrow[i] = lrow[i] * alpha[i] + xsimd::hadd(sum);
@@ -696,14 +699,13 @@ struct Body {
           float* dst = a.out + int64_t(q0 + i) * a.ldo + h * hd;
           for (int d = 0; d < hd; d += W) (V::load_aligned(o + i * hd + d) * V(r)).store_unaligned(dst + d);
         }
-        if (probe) {
+        if (probe) {  // p = e * exp(m_block - m_final) / l: one scalar exp per key block
           for (int i = 0; i < nq; i++) {
-            const V vm(mrow[i]), il(1.0f / lrow[i]);
             const float* li = lg + size_t(i) * nkp;
-            for (int kk = 0; kk < nkp; kk += W) {
-              V p = xsimd::exp(V::load_aligned(li + kk) - vm);
-              if (pair_mul) p *= xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + kk));
-              (V::load_aligned(ps + kk) + p * il).store_aligned(ps + kk);
+            for (int kbk = 0; kbk < nkb; kbk++) {
+              const V f(std::exp(mblk[i * nkb + kbk] - mrow[i]) / lrow[i]);
+              for (int kk = kbk * BK; kk < (kbk + 1) * BK; kk += W)
+                vfma(V::load_aligned(li + kk), f, V::load_aligned(ps + kk)).store_aligned(ps + kk);
             }
           }
         }

@@ -1,7 +1,9 @@
-// mut3r_convert IN.pth OUT.gguf [--type f32]: CUT3R checkpoint to GGUF.
-// mut3r_convert --random PRESET OUT.gguf [--seed S] [--type f32]: a seeded random model of a
-// released (or reduced) architecture, for benchmarks and tests.
+// mut3r_convert IN.pth OUT.gguf [--type f32|f16|q8_0] [--keep PATTERNS]: CUT3R checkpoint
+// to GGUF.
+// mut3r_convert --random PRESET OUT.gguf [--seed S] [--type ...] [--keep ...]: a seeded random
+// model of a released (or reduced) architecture, for benchmarks and tests.
 // Exit codes: 0 ok, 1 conversion error, 2 usage error.
+#include <algorithm>
 #include <cerrno>
 #include <cstdint>
 #include <cstdio>
@@ -15,11 +17,12 @@
 namespace {
 
 void usage(std::FILE* f) {
-  std::string presets;
+  std::string presets, keep;
   for (const std::string& p : mut3r::random_model_presets()) presets += "                   " + p + "\n";
+  for (const std::string& p : mut3r::default_keep_patterns()) keep += (keep.empty() ? "" : ",") + p;
   std::fprintf(f,
-               "usage: mut3r_convert IN.pth OUT.gguf [--type f32]\n"
-               "       mut3r_convert --random PRESET OUT.gguf [--seed S] [--type f32]\n"
+               "usage: mut3r_convert IN.pth OUT.gguf [--type f32|f16|q8_0] [--keep PATTERNS]\n"
+               "       mut3r_convert --random PRESET OUT.gguf [--seed S] [--type ...] [--keep ...]\n"
                "\n"
                "Converts a CUT3R checkpoint (torch.save zip) to a GGUF file for the mut3r engine.\n"
                "Only the tensors image-only streaming needs are written; the ray-map encoder,\n"
@@ -32,11 +35,19 @@ void usage(std::FILE* f) {
                "  --random PRESET  one of:\n"
                "%s"
                "  --seed S         random seed, a decimal 64-bit unsigned integer (default 0)\n"
-               "  --type f32       weight type (default f32; f16 and q8_0 are not supported yet)\n"
+               "  --type T         storage of the weight matrices: f32 (default), f16, or q8_0\n"
+               "                   (GGUF blocks of 32 int8 values with an fp16 scale). Norms,\n"
+               "                   biases, tokens, positional data and convolution weights stay\n"
+               "                   f32; q8_0 matrices whose rows are not a multiple of 32, f16.\n"
+               "  --keep PATTERNS  comma-separated globs of GGUF tensor names kept one step more\n"
+               "                   precise (q8_0 -> f16, f16 -> f32), or at the type a pattern\n"
+               "                   names (GLOB=f32 or GLOB=f16). Replaces the default list:\n"
+               "                   %s\n"
+               "                   --keep none keeps nothing back. May be repeated.\n"
                "  -h, --help       this text\n"
                "\n"
                "Exit status: 0 success, 1 conversion error, 2 usage error.\n",
-               presets.c_str());
+               presets.c_str(), keep.c_str());
 }
 
 int usage_error(const std::string& msg) {
@@ -90,12 +101,28 @@ int main(int argc, char** argv) {
       if (!std::strcmp(v, "f32")) {
         opt.type = mut3r::GgmlType::f32;
       } else if (!std::strcmp(v, "f16")) {
-        opt.type = mut3r::GgmlType::f16;  // refused by the converter: "not supported yet"
+        opt.type = mut3r::GgmlType::f16;
       } else if (!std::strcmp(v, "q8_0")) {
         opt.type = mut3r::GgmlType::q8_0;
       } else {
-        return usage_error(std::string("unknown --type '") + v + "' (expected f32)");
+        return usage_error(std::string("unknown --type '") + v + "' (expected f32, f16 or q8_0)");
       }
+      continue;
+    }
+    if (value("--keep", &v)) {
+      if (!v) return usage_error("--keep needs a value (a comma-separated list, or none)");
+      opt.keep_given = true;
+      if (!std::strcmp(v, "none")) continue;
+      std::string list = v;
+      size_t start = 0;
+      while (start <= list.size()) {
+        const size_t comma = std::min(list.find(',', start), list.size());
+        opt.keep.push_back(list.substr(start, comma - start));
+        start = comma + 1;
+      }
+      std::string e;
+      if (mut3r::check_keep_patterns(opt.keep, &e) != mut3r::Status::ok)
+        return usage_error("--keep: " + e);
       continue;
     }
     if (value("--random", &v)) {

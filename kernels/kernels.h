@@ -27,6 +27,15 @@ struct Matrix {
   int64_t cols = 0;
 };
 
+// Weight encodings, for the converter (offline, scalar). f16: IEEE half, round to nearest
+// even. Q8_0 (GGUF's block layout): blocks of 32 values, each 2 bytes of fp16 scale
+// d = max|x| / 127 then 32 int8 q = round(x / d) (half away from zero; d computed in float,
+// stored rounded to fp16), so a row of n values is n / 32 * 34 bytes.
+constexpr int kQ8_0BlockValues = 32;
+constexpr int kQ8_0BlockBytes = 34;
+void encode_f16(const float* x, int64_t n, uint16_t* out);
+void encode_q8_0(const float* x, int64_t n, void* out);  // n must be a multiple of 32
+
 // --- matmul -------------------------------------------------------------------------------
 
 enum class Epilogue : int {

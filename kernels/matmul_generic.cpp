@@ -133,6 +133,24 @@ void q8_quantize_rows_generic(const float* x, int64_t M, int64_t ldx, int64_t K,
   }
 }
 
+void encode_f16(const float* x, int64_t n, uint16_t* out) {
+  for (int64_t i = 0; i < n; i++) out[i] = fp32_to_fp16_bits(x[i]);
+}
+
+void encode_q8_0(const float* x, int64_t n, void* out) {
+  static_assert(kQ8_0BlockValues == kQ8Block && kQ8_0BlockBytes == sizeof(BlockQ8_0), "Q8_0 layout");
+  BlockQ8_0* blocks = static_cast<BlockQ8_0*>(out);
+  for (int64_t b = 0; b < n / kQ8Block; b++) {
+    const float* xb = x + b * kQ8Block;
+    float amax = 0.0f;
+    for (int j = 0; j < kQ8Block; j++) amax = std::max(amax, std::fabs(xb[j]));
+    const float d = amax / 127.0f;
+    const float id = d > 0.0f ? 1.0f / d : 0.0f;
+    blocks[b].d = fp32_to_fp16_bits(d);
+    for (int j = 0; j < kQ8Block; j++) blocks[b].qs[j] = int8_t(std::round(xb[j] * id));
+  }
+}
+
 void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* bias, float* y,
                        int64_t ldy, Epilogue ep) {
   const int64_t N = W.rows, nb = W.cols / kQ8Block;

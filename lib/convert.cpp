@@ -10,7 +10,10 @@
 #include <cstdio>
 #include <cstring>
 #include <deque>
+#include <fnmatch.h>
 #include <map>
+
+#include "kernels.h"
 
 namespace mut3r {
 
@@ -137,19 +140,137 @@ Status plan_conversion(const std::vector<CheckpointTensorInfo>& tensors,
       return Status::model_mismatch;
     }
     p.tensors.push_back(
-        ConversionPlan::Entry{s.name, tensors[it->second].name, s.shape, it->second});
+        ConversionPlan::Entry{s.name, tensors[it->second].name, s.shape, it->second, s.use});
   }
   *plan = std::move(p);
   return Status::ok;
 }
 
+// ---------------------------------------------------------------------------------------------
+// Storage policy
+
+std::vector<std::string> default_keep_patterns() {
+  return {"patch_embed.*", "head.proj.fc2.*", "head.cross_proj.fc2.*", "head.rgb_proj.fc2.*",
+          "head.pose_head.mlp.fc2.*"};
+}
+
+std::vector<std::string> effective_keep_patterns(const ConvertOptions& opt) {
+  return opt.keep_given ? opt.keep : default_keep_patterns();
+}
+
+namespace {
+
+// "GLOB" or "GLOB=TYPE" -> glob, and the type (f32 when `forced` is false: one step up).
+void split_keep(const std::string& p, std::string* glob, bool* forced, GgmlType* type) {
+  const size_t eq = p.rfind('=');
+  *forced = false;
+  *glob = p;
+  if (eq == std::string::npos) return;
+  const std::string t = p.substr(eq + 1);
+  if (t == "f32" || t == "f16") {
+    *forced = true;
+    *type = t == "f32" ? GgmlType::f32 : GgmlType::f16;
+    *glob = p.substr(0, eq);
+  }
+}
+
+GgmlType more_precise(GgmlType t) { return t == GgmlType::q8_0 ? GgmlType::f16 : GgmlType::f32; }
+
+void setup_policy_metadata(const ConvertOptions& opt, GgufWriter* w) {
+  // ggml's general.file_type: 0 all f32, 1 mostly f16, 7 mostly q8_0.
+  const uint32_t ftype = opt.type == GgmlType::q8_0 ? 7 : opt.type == GgmlType::f16 ? 1 : 0;
+  w->set_u32("general.file_type", ftype);
+  if (opt.type == GgmlType::q8_0) w->set_u32("general.quantization_version", 2);
+  w->set_str("cut3r.weight_type", ggml_type_name(opt.type));
+  std::string keep;
+  for (const std::string& k : effective_keep_patterns(opt)) keep += (keep.empty() ? "" : ",") + k;
+  w->set_str("cut3r.weight_keep", keep);
+}
+
+// Bytes of each type written, for the log.
+struct TypeTally {
+  size_t n[3] = {}, bytes[3] = {};
+  void add(GgmlType t, size_t b) {
+    const int i = t == GgmlType::f32 ? 0 : t == GgmlType::f16 ? 1 : 2;
+    n[i]++;
+    bytes[i] += b;
+  }
+  std::string str() const {
+    static const char* names[3] = {"f32", "f16", "q8_0"};
+    std::string s;
+    for (int i = 0; i < 3; i++)
+      if (n[i])
+        s += std::string(s.empty() ? "" : ", ") + std::to_string(n[i]) + " " + names[i] + " (" +
+             std::to_string(bytes[i]) + " bytes)";
+    return s;
+  }
+};
+
+size_t stored_bytes(const std::vector<int64_t>& shape, GgmlType type) {
+  if (shape.empty()) return ggml_row_bytes(type, 1);
+  size_t rows = 1;
+  for (size_t i = 0; i + 1 < shape.size(); i++) rows *= size_t(shape[i]);
+  return rows * ggml_row_bytes(type, shape.back());
+}
+
+}  // namespace
+
+Status check_keep_patterns(const std::vector<std::string>& keep, std::string* err) {
+  for (const std::string& p : keep) {
+    std::string glob;
+    bool forced;
+    GgmlType t = GgmlType::f32;
+    split_keep(p, &glob, &forced, &t);
+    const size_t eq = p.rfind('=');
+    if (!forced && eq != std::string::npos) {
+      set_err(err, "keep pattern '" + p + "': type '" + p.substr(eq + 1) +
+                       "' is not f32 or f16 (kept tensors are never stored below f16)");
+      return Status::invalid_argument;
+    }
+    if (glob.empty()) {
+      set_err(err, "empty keep pattern in '" + p + "'");
+      return Status::invalid_argument;
+    }
+  }
+  return Status::ok;
+}
+
+GgmlType storage_type(const TensorSpec& spec, const ConvertOptions& opt) {
+  if (spec.use != TensorUse::linear || opt.type == GgmlType::f32) return GgmlType::f32;
+  for (const std::string& p : effective_keep_patterns(opt)) {
+    std::string glob;
+    bool forced;
+    GgmlType t = GgmlType::f32;
+    split_keep(p, &glob, &forced, &t);
+    if (fnmatch(glob.c_str(), spec.name.c_str(), 0) == 0) return forced ? t : more_precise(opt.type);
+  }
+  if (opt.type == GgmlType::q8_0 && (spec.shape.empty() || spec.shape.back() % 32 != 0))
+    return GgmlType::f16;  // rows do not split into blocks of 32
+  return opt.type;
+}
+
+void encode_tensor(const float* x, const std::vector<int64_t>& shape, GgmlType type,
+                   std::vector<uint8_t>* out) {
+  size_t n = 1;
+  for (int64_t d : shape) n *= size_t(d);
+  out->assign(stored_bytes(shape, type), 0);
+  switch (type) {
+    case GgmlType::f32:
+      std::memcpy(out->data(), x, n * sizeof(float));
+      break;
+    case GgmlType::f16:
+      kernels::encode_f16(x, int64_t(n), reinterpret_cast<uint16_t*>(out->data()));
+      break;
+    case GgmlType::q8_0:
+      kernels::encode_q8_0(x, int64_t(n), out->data());
+      break;
+  }
+}
+
 Status convert_checkpoint(const PthCheckpoint& ckpt, const std::string& out_path,
                           const ConvertOptions& opt, std::string* err, std::string* log) {
-  if (opt.type != GgmlType::f32) {
-    set_err(err, std::string("weight type ") + ggml_type_name(opt.type) +
-                     " is not supported yet (only f32)");
-    return Status::unsupported;
-  }
+  Status s = check_keep_patterns(effective_keep_patterns(opt), err);
+  if (s != Status::ok) return s;
   const std::string ctor = opt.constructor.empty() ? ckpt.constructor() : opt.constructor;
   std::string lg;
   lg += "constructor: " + (ctor.empty() ? std::string("(none)") : ctor) + "\n";
@@ -158,7 +279,7 @@ Status convert_checkpoint(const PthCheckpoint& ckpt, const std::string& out_path
   infos.reserve(ckpt.tensors.size());
   for (const PthTensor& t : ckpt.tensors) infos.push_back(CheckpointTensorInfo{t.name, t.shape});
   ConversionPlan plan;
-  Status s = plan_conversion(infos, ctor, &plan, err);
+  s = plan_conversion(infos, ctor, &plan, err);
   if (s != Status::ok) {
     if (log) *log = lg;
     return s;
@@ -168,35 +289,44 @@ Status convert_checkpoint(const PthCheckpoint& ckpt, const std::string& out_path
   GgufWriter w;
   config_to_gguf(plan.cfg, &w);
   w.set_str("general.name", opt.name.empty() ? file_stem(out_path) : opt.name);
-  std::deque<std::vector<float>> owned;  // tensors that needed a conversion or a gather
-  size_t bytes = 0, copies = 0;
+  setup_policy_metadata(opt, &w);
+  std::deque<std::vector<uint8_t>> owned;  // tensors that needed a conversion or a gather
+  std::vector<float> values;
+  TypeTally tally;
+  size_t copies = 0;
   for (const ConversionPlan::Entry& e : plan.tensors) {
     const PthTensor& t = ckpt.tensors[e.source];
-    const size_t nbytes = size_t(t.numel()) * 4;
-    const void* data = ckpt.f32_bytes(t);
-    if (!data) {
-      owned.emplace_back();
-      std::string e2;
-      s = ckpt.to_f32(t, &owned.back(), &e2);
-      if (s != Status::ok) {
-        set_err(err, e2);
-        if (log) *log = lg;
-        return s;
+    const GgmlType type = storage_type(TensorSpec{e.gguf_name, e.shape, e.use}, opt);
+    const void* data = ckpt.f32_bytes(t);  // stored f32 and contiguous: written in place
+    size_t nbytes = size_t(t.numel()) * 4;
+    if (!data || type != GgmlType::f32) {
+      const float* x = static_cast<const float*>(data);
+      if (!x) {
+        std::string e2;
+        s = ckpt.to_f32(t, &values, &e2);
+        if (s != Status::ok) {
+          set_err(err, e2);
+          if (log) *log = lg;
+          return s;
+        }
+        x = values.data();
       }
+      owned.emplace_back();
+      encode_tensor(x, e.shape, type, &owned.back());
       data = owned.back().data();
+      nbytes = owned.back().size();
       ++copies;
     }
-    w.add_tensor(e.gguf_name, GgmlType::f32, e.shape, data, nbytes);
-    bytes += nbytes;
+    w.add_tensor(e.gguf_name, type, e.shape, data, nbytes);
+    tally.add(type, nbytes);
   }
   s = w.write(out_path, err);
   if (s != Status::ok) {
     if (log) *log = lg;
     return s;
   }
-  lg += "wrote " + std::to_string(plan.tensors.size()) + " tensors (" + std::to_string(bytes) +
-        " bytes of f32";
-  if (copies) lg += ", " + std::to_string(copies) + " converted or gathered";
+  lg += "wrote " + std::to_string(plan.tensors.size()) + " tensors (" + tally.str();
+  if (copies) lg += "; " + std::to_string(copies) + " converted or gathered";
   lg += "), skipped " + std::to_string(plan.unused.size()) + " unused, to " + out_path + "\n";
   if (log) *log = lg;
   return Status::ok;
@@ -204,11 +334,8 @@ Status convert_checkpoint(const PthCheckpoint& ckpt, const std::string& out_path
 
 Status convert_checkpoint(const std::string& in_path, const std::string& out_path,
                           const ConvertOptions& opt, std::string* err, std::string* log) {
-  if (opt.type != GgmlType::f32) {
-    set_err(err, std::string("weight type ") + ggml_type_name(opt.type) +
-                     " is not supported yet (only f32)");
-    return Status::unsupported;
-  }
+  const Status sk = check_keep_patterns(effective_keep_patterns(opt), err);
+  if (sk != Status::ok) return sk;
   PthCheckpoint ckpt;
   const Status s = ckpt.open(in_path, err);
   if (s != Status::ok) return s;
@@ -466,15 +593,12 @@ Status random_model_config(const std::string& preset, ModelConfig* cfg, std::str
 // passes go to out_path + ".rand", renamed to out_path at the end.
 Status write_random_model(const std::string& preset, const std::string& out_path, uint64_t seed,
                           const ConvertOptions& opt, std::string* err, std::string* log) {
-  if (opt.type != GgmlType::f32) {
-    set_err(err, std::string("weight type ") + ggml_type_name(opt.type) +
-                     " is not supported yet (only f32)");
-    return Status::unsupported;
-  }
+  Status s = check_keep_patterns(effective_keep_patterns(opt), err);
+  if (s != Status::ok) return s;
   std::string lg = "preset: " + preset + ", seed " + std::to_string(seed) + "\n";
   ConversionPlan plan;
   std::string ctor;
-  Status s = random_plan(preset, opt.constructor, &plan, &ctor, err);
+  s = random_plan(preset, opt.constructor, &plan, &ctor, err);
   if (s != Status::ok) {
     if (log) *log = lg;
     return s;
@@ -482,12 +606,16 @@ Status write_random_model(const std::string& preset, const std::string& out_path
   lg += "constructor: " + ctor + "\n";
   lg += "config: " + describe_config(plan.cfg) + "\n";
 
-  size_t max_numel = 0, bytes = 0;
+  std::vector<GgmlType> types;
+  size_t max_numel = 0;
+  TypeTally tally;
   for (const ConversionPlan::Entry& e : plan.tensors) {
+    types.push_back(storage_type(TensorSpec{e.gguf_name, e.shape, e.use}, opt));
     max_numel = std::max(max_numel, numel_of(e.shape));
-    bytes += numel_of(e.shape) * 4;
+    tally.add(types.back(), stored_bytes(e.shape, types.back()));
   }
-  std::vector<float> buf(max_numel, 0.0f);
+  std::vector<float> buf(max_numel, 0.0f);  // f32 is the largest encoding: also the zero bytes
+  std::vector<uint8_t> encoded;
 
   const std::string tmp = out_path + ".rand";
   {
@@ -496,8 +624,11 @@ Status write_random_model(const std::string& preset, const std::string& out_path
     w.set_str("general.name", opt.name.empty() ? file_stem(out_path) : opt.name);
     w.set_str("cut3r.random_preset", preset);
     w.set_str("cut3r.random_seed", std::to_string(seed));
-    for (const ConversionPlan::Entry& e : plan.tensors)
-      w.add_tensor(e.gguf_name, GgmlType::f32, e.shape, buf.data(), numel_of(e.shape) * 4);
+    setup_policy_metadata(opt, &w);
+    for (size_t i = 0; i < plan.tensors.size(); ++i) {
+      const ConversionPlan::Entry& e = plan.tensors[i];
+      w.add_tensor(e.gguf_name, types[i], e.shape, buf.data(), stored_bytes(e.shape, types[i]));
+    }
     s = w.write(tmp, err);
     if (s != Status::ok) {
       if (log) *log = lg;
@@ -524,7 +655,8 @@ Status write_random_model(const std::string& preset, const std::string& out_path
     const uint64_t align = file_alignment(f);
     const uint8_t* first = static_cast<const uint8_t*>(ts.front().data);
     for (size_t i = 0; i < ts.size(); ++i) {
-      if (ts[i].name != plan.tensors[i].gguf_name || ts[i].nbytes != numel_of(ts[i].shape) * 4)
+      if (ts[i].name != plan.tensors[i].gguf_name || ts[i].type != types[i] ||
+          ts[i].nbytes != stored_bytes(ts[i].shape, types[i]))
         return fail_io("'" + tmp + "': unexpected layout at tensor '" + ts[i].name + "'");
       offsets.push_back(uint64_t(static_cast<const uint8_t*>(ts[i].data) - first));
     }
@@ -547,8 +679,9 @@ Status write_random_model(const std::string& preset, const std::string& out_path
       std::fclose(f);
       return fail_io("'" + tmp + "' is too large for this platform's file offsets");
     }
+    encode_tensor(buf.data(), e.shape, types[i], &encoded);
     ok = fseeko(f, off_t(at), SEEK_SET) == 0 &&
-         std::fwrite(buf.data(), sizeof(float), n, f) == n;
+         std::fwrite(encoded.data(), 1, encoded.size(), f) == encoded.size();
   }
   ok = ok && std::fflush(f) == 0 && fsync(fileno(f)) == 0;
   const int saved = errno;
@@ -557,8 +690,8 @@ Status write_random_model(const std::string& preset, const std::string& out_path
     return fail_io("cannot write '" + tmp + "': " + std::strerror(saved ? saved : EIO));
   if (std::rename(tmp.c_str(), out_path.c_str()) != 0)
     return fail_io("cannot rename '" + tmp + "' to '" + out_path + "': " + std::strerror(errno));
-  lg += "wrote " + std::to_string(plan.tensors.size()) + " tensors (" + std::to_string(bytes) +
-        " bytes of f32, random, seed " + std::to_string(seed) + ") to " + out_path + "\n";
+  lg += "wrote " + std::to_string(plan.tensors.size()) + " tensors (" + tally.str() +
+        "; random, seed " + std::to_string(seed) + ") to " + out_path + "\n";
   if (log) *log = lg;
   return Status::ok;
 }

@@ -16,11 +16,35 @@
 
 namespace mut3r {
 
+// Weight storage policy. `type` is the target of the weight matrices (Linear layers and the
+// patch embedding); the other tensors keep more precision:
+//  - norms, biases, tokens, positional data, memory and transposed-conv weights: f32 (the
+//    engine reads them as plain floats; they are a fraction of a percent of the bytes);
+//  - Conv2d weights (the DPT head): f32, the operand the convolution kernel reads in place;
+//  - matrices whose name matches a keep pattern: one step up (q8_0 -> f16, f16 -> f32), or
+//    the type the pattern names ("PATTERN=f32");
+//  - with q8_0, a matrix whose rows are not a multiple of 32 (the block rule): f16.
+// Keep patterns are shell globs on GGUF tensor names ('*' also matches dots).
 struct ConvertOptions {
-  GgmlType type = GgmlType::f32;  // only f32 for now; f16 / q8_0 are refused as unsupported
+  GgmlType type = GgmlType::f32;
+  std::vector<std::string> keep;  // "GLOB" or "GLOB=f32|f16"; see keep_given
+  bool keep_given = false;        // keep replaces default_keep_patterns() (else it is unused)
   std::string name;               // general.name; default: the output file's stem
   std::string constructor;        // overrides the checkpoint's args.model when not empty
 };
+
+// The default keep list: the patch embedding and the heads' last layers (the layers whose
+// error reaches the outputs unfiltered). docs/quantization.md has what each choice costs.
+std::vector<std::string> default_keep_patterns();
+// The keep patterns `opt` applies (its own or the defaults).
+std::vector<std::string> effective_keep_patterns(const ConvertOptions& opt);
+// invalid_argument naming the pattern if one is empty or names a type other than f32 / f16.
+Status check_keep_patterns(const std::vector<std::string>& keep, std::string* err);
+// The type the converter stores `spec` as under `opt` (patterns assumed valid).
+GgmlType storage_type(const TensorSpec& spec, const ConvertOptions& opt);
+// f32 values -> the bytes of a tensor of `shape` stored as `type` (row rule already checked).
+void encode_tensor(const float* x, const std::vector<int64_t>& shape, GgmlType type,
+                   std::vector<uint8_t>* out);
 
 // A checkpoint tensor as the validation sees it.
 struct CheckpointTensorInfo {
@@ -35,6 +59,7 @@ struct ConversionPlan {
     std::string torch_name;
     std::vector<int64_t> shape;
     size_t source = 0;  // index into the checkpoint tensor list
+    TensorUse use = TensorUse::param;
   };
   std::vector<Entry> tensors;       // in expected_tensors() order
   std::vector<std::string> unused;  // checkpoint tensors accepted and skipped
@@ -86,7 +111,8 @@ Status random_model_config(const std::string& preset, ModelConfig* cfg, std::str
 // Writes a GGUF model of the preset with weights drawn deterministically from `seed` (the
 // same preset, seed and options give a byte-identical file on every run; see convert.cpp for
 // the distributions). Metadata as a converted checkpoint, plus cut3r.random_preset and
-// cut3r.random_seed (decimal string). opt.type must be f32; opt.name sets general.name
+// cut3r.random_seed (decimal string). opt.type and opt.keep as for a checkpoint (each tensor is
+// drawn in f32, then stored); opt.name sets general.name
 // (default: the output file's stem); opt.constructor, if set, replaces the preset's constructor
 // string (the shapes stay the preset's). The file is written atomically, one tensor in memory
 // at a time (peak memory is the largest tensor, not the model). `log` as convert_checkpoint.

@@ -767,7 +767,7 @@ void config_to_gguf(const ModelConfig& c, GgufWriter* w) {
   w->set_str("cut3r.depth_mode", kDepthMode);
   w->set_str("cut3r.conf_mode", kConfMode);
   w->set_str("cut3r.pose_mode", kPoseMode);
-  w->set_str("cut3r.weight_type", "f32");
+  w->set_str("cut3r.weight_type", "f32");  // the converter sets the policy it applied
   w->set_str("cut3r.constructor", c.constructor);
 }
 
@@ -880,8 +880,9 @@ Status config_from_gguf(const GgufFile& f, ModelConfig* out, std::string* err) {
                      "', pose '" + pose_mode + "')");
     return Status::unsupported;
   }
-  if (weight_type != "f32") {
-    set_err(err, "unsupported cut3r.weight_type '" + weight_type + "' (this build reads f32)");
+  // Informational (each tensor carries its own type), but a file of a newer policy is refused.
+  if (weight_type != "f32" && weight_type != "f16" && weight_type != "q8_0") {
+    set_err(err, "unsupported cut3r.weight_type '" + weight_type + "' (this build reads f32, f16, q8_0)");
     return Status::unsupported;
   }
   if (!validate_config(c, &e)) {
@@ -908,9 +909,9 @@ Status validate_tensors(const GgufFile& f, const ModelConfig& cfg, std::string* 
                        shape_str(it->second->shape));
       return Status::model_mismatch;
     }
-    if (t.type != GgmlType::f32) {
+    if (t.type != GgmlType::f32 && it->second->use == TensorUse::param) {
       set_err(err, "tensor '" + t.name + "' has type " + ggml_type_name(t.type) +
-                       "; this build supports f32 weights only");
+                       "; norms, biases, tokens and transposed-conv weights must be f32");
       return Status::model_mismatch;
     }
   }

@@ -434,12 +434,13 @@ int state_width(int s) {
 
 using Shape = std::vector<int64_t>;
 
-void add(std::vector<TensorSpec>* v, const std::string& name, Shape shape) {
-  v->push_back(TensorSpec{name, std::move(shape)});
+void add(std::vector<TensorSpec>* v, const std::string& name, Shape shape,
+         TensorUse use = TensorUse::param) {
+  v->push_back(TensorSpec{name, std::move(shape), use});
 }
 
 void lin(std::vector<TensorSpec>* v, const std::string& p, int64_t out, int64_t in) {
-  add(v, p + ".weight", {out, in});
+  add(v, p + ".weight", {out, in}, TensorUse::linear);
   add(v, p + ".bias", {out});
 }
 void norm(std::vector<TensorSpec>* v, const std::string& p, int64_t c) {
@@ -448,8 +449,14 @@ void norm(std::vector<TensorSpec>* v, const std::string& p, int64_t c) {
 }
 void conv(std::vector<TensorSpec>* v, const std::string& p, int64_t out, int64_t in, int64_t k,
           bool bias = true) {
-  add(v, p + ".weight", {out, in, k, k});
+  add(v, p + ".weight", {out, in, k, k}, TensorUse::conv);
   if (bias) add(v, p + ".bias", {out});
+}
+// ConvTranspose2d: weight [in, out, k, k], read as plain f32 by its kernel.
+void conv_transpose(std::vector<TensorSpec>* v, const std::string& p, int64_t in, int64_t out,
+                    int64_t k) {
+  add(v, p + ".weight", {in, out, k, k});
+  add(v, p + ".bias", {out});
 }
 
 // croco Block: norm1, attn.qkv, attn.proj, norm2, mlp.fc1, mlp.fc2.
@@ -520,10 +527,9 @@ void dpt_adapter(std::vector<TensorSpec>* v, const std::string& p, const ModelCo
   conv(v, p + ".head.4", out_ch, c.dpt_last_dim, 1);
   const int64_t tok[4] = {c.enc_dim, c.dec_dim, c.dec_dim, c.dec_dim};
   conv(v, p + ".act_postprocess.0.0", L[0], tok[0], 1);
-  // ConvTranspose weights are [in, out, k, k].
-  conv(v, p + ".act_postprocess.0.1", L[0], L[0], 4);
+  conv_transpose(v, p + ".act_postprocess.0.1", L[0], L[0], 4);
   conv(v, p + ".act_postprocess.1.0", L[1], tok[1], 1);
-  conv(v, p + ".act_postprocess.1.1", L[1], L[1], 2);
+  conv_transpose(v, p + ".act_postprocess.1.1", L[1], L[1], 2);
   conv(v, p + ".act_postprocess.2.0", L[2], tok[2], 1);
   conv(v, p + ".act_postprocess.3.0", L[3], tok[3], 1);
   conv(v, p + ".act_postprocess.3.1", L[3], L[3], 3);
@@ -831,7 +837,7 @@ std::vector<TensorSpec> expected_tensors(const ModelConfig& c) {
   std::vector<TensorSpec> v;
   const int64_t ce = c.enc_dim, cd = c.dec_dim, p = c.patch_size, r = c.mlp_ratio;
   add(&v, "pose_token", {1, 1, cd});
-  add(&v, "patch_embed.proj.weight", {ce, 3, p, p});
+  add(&v, "patch_embed.proj.weight", {ce, 3, p, p}, TensorUse::linear);
   add(&v, "patch_embed.proj.bias", {ce});
   for (int l = 0; l < c.enc_depth; ++l)
     enc_block(&v, "enc_blocks." + std::to_string(l), ce, r * ce);

@@ -49,5 +49,9 @@ set_tests_properties(test_cli PROPERTIES FIXTURES_REQUIRED golden_gguf)
 mut3r_test(test_gating test_gating.cpp)
 set_tests_properties(test_gating PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
+mut3r_test(test_quantized test_quantized.cpp)
+target_link_libraries(test_quantized PRIVATE mut3r_pth)
+set_tests_properties(test_quantized PROPERTIES FIXTURES_REQUIRED golden_gguf)
+
 mut3r_test(test_shapes test_shapes.cpp)
 set_tests_properties(test_shapes PROPERTIES FIXTURES_REQUIRED golden_gguf)

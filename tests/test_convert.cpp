@@ -1394,10 +1394,26 @@ TEST_CASE("convert_checkpoint: edited checkpoints are refused, nothing is writte
   CHECK(!exists(out));
 
   ck.tensors = saved;
+  opt.keep_given = true;
+  opt.keep = {"head.*=q8_0"};  // kept tensors are never stored below f16
+  CHECK(convert_checkpoint(ck, out, opt, &err, &log) == Status::invalid_argument);
+  CHECK(contains(err, "head.*=q8_0"));
+  CHECK(!exists(out));
+  opt.keep = {"enc_blocks.0.*=f32"};
   opt.type = GgmlType::f16;
-  CHECK(convert_checkpoint(ck, out, opt, &err, &log) == Status::unsupported);
-  CHECK(contains(err, "not supported yet"));
+  REQUIRE_MESSAGE(convert_checkpoint(ck, out, opt, &err, &log) == Status::ok, err);
+  CHECK(contains(log, " f16 ("));
+  {
+    GgufFile h;
+    REQUIRE(h.open(out, &err) == Status::ok);
+    CHECK(h.tensor("enc_blocks.0.attn.qkv.weight")->type == GgmlType::f32);
+    CHECK(h.tensor("enc_blocks.1.attn.qkv.weight")->type == GgmlType::f16);
+    CHECK(h.tensor("patch_embed.proj.weight")->type == GgmlType::f16);  // the list replaced the defaults
+    CHECK(h.value("cut3r.weight_keep")->s == "enc_blocks.0.*=f32");
+  }
   opt.type = GgmlType::f32;
+  opt.keep_given = false;
+  opt.keep.clear();
 
   // A constructor override, and a custom name.
   opt.name = "custom";
@@ -1433,8 +1449,30 @@ TEST_CASE("mut3r_convert command line") {
   CHECK(!exists(out));
   CHECK(!exists(out + ".tmp"));
 
-  CHECK(run(exe + " " + golden("tiny-dpt", "model.pth") + " " + out + " --type f16") == 1);
+  CHECK(run(exe + " " + golden("tiny-dpt", "model.pth") + " " + out + " --type q4_0") == 2);
+  CHECK(run(exe + " " + golden("tiny-dpt", "model.pth") + " " + out + " --type q8_0 --keep 'head.*=q8_0'") == 2);
+  CHECK(run(exe + " " + golden("tiny-dpt", "model.pth") + " " + out + " --type q8_0 --keep ,") == 2);
+  CHECK(run(exe + " " + golden("tiny-dpt", "model.pth") + " " + out + " --keep") == 2);
   CHECK(!exists(out));
+  CHECK(run(exe + " " + golden("tiny-dpt", "model.pth") + " " + out + " --type q8_0 --keep none") == 0);
+  {
+    GgufFile q;
+    std::string e;
+    REQUIRE(q.open(out, &e) == Status::ok);
+    CHECK(q.tensor("head.pose_head.mlp.fc2.weight")->type == GgmlType::q8_0);  // not kept back
+    CHECK(q.value("cut3r.weight_keep")->s.empty());
+  }
+  CHECK(run(exe + " " + golden("tiny-dpt", "model.pth") + " " + out +
+            " --type=q8_0 --keep 'enc_blocks.*' --keep 'head.pose_head.*=f32'") == 0);
+  {
+    GgufFile q;
+    std::string e;
+    REQUIRE(q.open(out, &e) == Status::ok);
+    CHECK(q.tensor("enc_blocks.1.mlp.fc2.weight")->type == GgmlType::f16);
+    CHECK(q.tensor("head.pose_head.mlp.fc2.weight")->type == GgmlType::f32);
+    CHECK(q.tensor("dec_blocks.0.mlp.fc2.weight")->type == GgmlType::q8_0);
+  }
+  std::remove(out.c_str());
 
   // An existing output survives a failed run untouched.
   write_all(out, {'o', 'l', 'd'});

@@ -328,7 +328,7 @@ TEST_CASE("mut3r_convert --random command line") {
   CHECK(run(exe + " --random cut3r-mini-224-linear " + out + " --seed 12x") == 2);
   CHECK(run(exe + " --random cut3r-mini-224-linear " + out + " --seed 18446744073709551616") == 2);
   CHECK(run(exe + " a.pth " + out + " --seed 1") == 2);
-  CHECK(run(exe + " --random cut3r-mini-224-linear " + out + " --type f16") == 1);
+  CHECK(run(exe + " --random cut3r-mini-224-linear " + out + " --type q4_0") == 2);
   CHECK(!exists(out));
 
   CHECK(run(exe + " --random cut3r-mini-224-linear " + out + " --seed 18446744073709551615") == 0);
@@ -355,6 +355,47 @@ TEST_CASE("mut3r_convert --random command line") {
   REQUIRE(fx.tensors().size() == fy.tensors().size());
   for (size_t i = 0; i < fx.tensors().size(); ++i)
     CHECK(std::memcmp(fx.tensors()[i].data, fy.tensors()[i].data, fx.tensors()[i].nbytes) == 0);
+}
+
+TEST_CASE("random models in f16 / q8_0: the f32 model's tensors, stored by the policy") {
+  Cleanup cleanup;
+  std::string err;
+  const std::string f32 = cleanup.add(kOut + "/random-types-f32.gguf");
+  REQUIRE(write_random_model("cut3r-mini-512-dpt", f32, 5, ConvertOptions(), &err, nullptr) == Status::ok);
+  GgufFile a;
+  REQUIRE(a.open(f32, &err) == Status::ok);
+  for (GgmlType type : {GgmlType::f16, GgmlType::q8_0}) {
+    CAPTURE(ggml_type_name(type));
+    ConvertOptions opt;
+    opt.type = type;
+    const std::string path = cleanup.add(kOut + "/random-types-" + ggml_type_name(type) + ".gguf");
+    std::string log;
+    REQUIRE_MESSAGE(write_random_model("cut3r-mini-512-dpt", path, 5, opt, &err, &log) == Status::ok, err);
+    CHECK(log.find(std::string(" ") + ggml_type_name(type) + " (") != std::string::npos);
+    GgufFile b;
+    REQUIRE(b.open(path, &err) == Status::ok);
+    CHECK(b.value("cut3r.weight_type")->s == ggml_type_name(type));
+    ModelConfig cfg;
+    REQUIRE(config_from_gguf(b, &cfg, &err) == Status::ok);
+    REQUIRE(validate_tensors(b, cfg, &err) == Status::ok);
+    int at_target = 0;
+    std::vector<uint8_t> want;
+    for (const TensorSpec& spec : expected_tensors(cfg)) {
+      const GgufTensor* ta = a.tensor(spec.name);
+      const GgufTensor* tb = b.tensor(spec.name);
+      REQUIRE(ta);
+      REQUIRE(tb);
+      CHECK(tb->type == storage_type(spec, opt));
+      at_target += tb->type == type;
+      encode_tensor(static_cast<const float*>(ta->data), spec.shape, tb->type, &want);
+      REQUIRE(want.size() == tb->nbytes);
+      CHECK_MESSAGE(std::memcmp(want.data(), tb->data, want.size()) == 0, spec.name);
+    }
+    CHECK(at_target > 100);
+    Model m;
+    REQUIRE_MESSAGE(m.load(path, &err) == Status::ok, err);
+    CHECK(m.weight_bytes() < a.size_bytes() * (type == GgmlType::f16 ? 0.6 : 0.4));
+  }
 }
 
 // The full-size presets are too big to write in a test (2.9 / 3.1 GB). Given files written by

@@ -62,10 +62,18 @@ struct ModelConfig {
   int enc_head_dim() const { return enc_dim / enc_heads; }
 };
 
+// How the engine reads a tensor, which decides the storage types it accepts.
+enum class TensorUse {
+  param,   // norms, biases, tokens, positional data, transposed-conv weights: f32 only
+  linear,  // a Linear (or patch embedding) weight [out, in...]: f32, f16 or Q8_0
+  conv,    // a Conv2d weight [out, in, k, k]: f32, f16 or Q8_0 (f32 takes the fast kernel)
+};
+
 // One expected tensor of the image-only streaming model.
 struct TensorSpec {
   std::string name;             // GGUF name (see gguf_name_from_torch)
   std::vector<int64_t> shape;   // PyTorch order, outermost first
+  TensorUse use = TensorUse::param;
 };
 
 // The complete list of tensors the engine needs, with their shapes, for a config.

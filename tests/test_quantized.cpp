@@ -1,0 +1,263 @@
+// f16 and Q8_0 conversions of the golden models against the original code's f32 outputs, on
+// every frame: the storage policy, the engine on mixed weight types, and the accuracy limits
+// (about twice the error of the same quantization emulated in the original PyTorch code).
+#include <doctest/doctest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include "convert.h"
+#include "gguf.h"
+#include "kernels.h"
+#include "mut3r/mut3r.h"
+#include "test_util.h"
+
+namespace {
+
+using mut3r::GgmlType;
+
+struct Err {
+  double max_abs = 0, max_ref = 0, sum_abs = 0, sum_ref = 0;
+  void add(const float* a, const std::vector<float>& ref) {
+    for (size_t i = 0; i < ref.size(); i++) {
+      max_abs = std::max(max_abs, double(std::fabs(a[i] - ref[i])));
+      max_ref = std::max(max_ref, double(std::fabs(ref[i])));
+      sum_abs += std::fabs(double(a[i]) - ref[i]);
+      sum_ref += std::fabs(double(ref[i]));
+    }
+  }
+  double max_rel() const { return max_abs / max_ref; }       // max|d| / max|ref|
+  double mean_rel() const { return sum_abs / sum_ref; }      // sum|d| / sum|ref|
+};
+
+struct RunErrors {
+  Err pts_self, conf_self, pts_other, conf_other, rgb, pose;  // pose: camera_pose and c2w
+};
+
+// Runs the six golden frames (plain CUT3R) of `model_name` on the GGUF at `path`.
+RunErrors run_against_golden(const std::string& model_name, const std::string& path) {
+  const std::string dir = test::golden(model_name);
+  mut3r::Model model;
+  std::string err;
+  RunErrors e;
+  REQUIRE_MESSAGE(model.load(path, &err) == mut3r::Status::ok, err);
+  const mut3r::NpyArray img0 = test::load_npy(dir + "/inputs/img_000.npy");
+  mut3r::StreamOptions opt;
+  opt.height = int(img0.shape[2]);
+  opt.width = int(img0.shape[3]);
+  opt.gate.enabled = false;
+  mut3r::Stream stream;
+  REQUIRE_MESSAGE(stream.create(model, opt, &err) == mut3r::Status::ok, err);
+  for (int t = 0; t < 6; t++) {
+    const std::string T = test::frame_tag(t);
+    const mut3r::NpyArray img = test::load_npy(dir + "/inputs/img_" + T + ".npy");
+    mut3r::FrameOutputs out;
+    REQUIRE_MESSAGE(stream.step(img.data.data(), &out, &err) == mut3r::Status::ok, err);
+    auto ref = [&](const std::string& key) { return test::load_npy(dir + "/out/" + T + "_" + key + ".npy").data; };
+    e.pts_self.add(out.pts3d_in_self_view, ref("pts3d_in_self_view"));
+    e.conf_self.add(out.conf_self, ref("conf_self"));
+    e.pts_other.add(out.pts3d_in_other_view, ref("pts3d_in_other_view"));
+    e.conf_other.add(out.conf, ref("conf"));
+    e.rgb.add(out.rgb, ref("rgb"));
+    e.pose.add(out.camera_pose, ref("camera_pose"));
+    e.pose.add(out.camera_c2w, ref("camera_c2w"));
+  }
+  return e;
+}
+
+void print(const std::string& what, const RunErrors& e) {
+  std::printf("%-18s max|d|/max|ref|: pts %.2e %.2e conf %.2e %.2e rgb %.2e | sum|d|/sum|ref|: "
+              "pts %.2e %.2e conf %.2e %.2e | pose max|d| %.2e\n",
+              what.c_str(), e.pts_self.max_rel(), e.pts_other.max_rel(), e.conf_self.max_rel(),
+              e.conf_other.max_rel(), e.rgb.max_rel(), e.pts_self.mean_rel(),
+              e.pts_other.mean_rel(), e.conf_self.mean_rel(), e.conf_other.mean_rel(),
+              e.pose.max_abs);
+}
+
+void check_f16_limits(const RunErrors& e) {
+  constexpr double kMap = 5e-3, kPose = 5e-3;
+  CHECK(e.pts_self.max_rel() <= kMap);
+  CHECK(e.conf_self.max_rel() <= kMap);
+  CHECK(e.pts_other.max_rel() <= kMap);
+  CHECK(e.conf_other.max_rel() <= kMap);
+  CHECK(e.rgb.max_rel() <= kMap);
+  CHECK(e.pose.max_abs <= kPose);
+}
+
+std::string model_path(const std::string& model_name, const char* type) {
+  return test::out_dir() + "/" + model_name + (type[0] ? std::string("-") + type : "") + ".gguf";
+}
+
+GgmlType type_of(const mut3r::GgufFile& f, const std::string& name) {
+  const mut3r::GgufTensor* t = f.tensor(name);
+  REQUIRE_MESSAGE(t, "no tensor " << name);
+  return t->type;
+}
+
+}  // namespace
+
+TEST_CASE("quantized golden models: f16 within 5e-3 of the f32 outputs, every frame") {
+  for (const char* m : {"tiny-linear", "tiny-dpt"}) {
+    CAPTURE(m);
+    const RunErrors e = run_against_golden(m, model_path(m, "f16"));
+    print(std::string(m) + " f16", e);
+    check_f16_limits(e);
+    // The errors are those of the weights: the f32 file is two orders of magnitude closer.
+    const RunErrors e32 = run_against_golden(m, model_path(m, ""));
+    CHECK(e32.pts_self.max_rel() < e.pts_self.max_rel());
+  }
+}
+
+TEST_CASE("quantized golden models: q8_0 mean relative error within limits, every frame") {
+  for (const char* m : {"tiny-linear", "tiny-dpt"}) {
+    CAPTURE(m);
+    const RunErrors e = run_against_golden(m, model_path(m, "q8_0"));
+    print(std::string(m) + " q8_0", e);
+    CHECK(e.pts_self.mean_rel() <= 2e-1);
+    CHECK(e.pts_other.mean_rel() <= 2e-1);
+    CHECK(e.conf_self.mean_rel() <= 5e-2);
+    CHECK(e.conf_other.mean_rel() <= 5e-2);
+    CHECK(e.pose.max_abs <= 6e-2);
+    // Quantization does change the outputs (the int8 path ran, not a silent f32 fallback).
+    CHECK(e.pts_self.mean_rel() > 1e-4);
+  }
+}
+
+TEST_CASE("storage policy of the converted files") {
+  std::string err;
+  for (const char* m : {"tiny-linear", "tiny-dpt"}) {
+    CAPTURE(m);
+    mut3r::GgufFile f32, f16, q8;
+    REQUIRE(f32.open(model_path(m, ""), &err) == mut3r::Status::ok);
+    REQUIRE(f16.open(model_path(m, "f16"), &err) == mut3r::Status::ok);
+    REQUIRE(q8.open(model_path(m, "q8_0"), &err) == mut3r::Status::ok);
+    CHECK(f32.value("cut3r.weight_type")->s == "f32");
+    CHECK(f16.value("cut3r.weight_type")->s == "f16");
+    CHECK(q8.value("cut3r.weight_type")->s == "q8_0");
+    CHECK(q8.value("general.file_type")->u == 7);
+    CHECK(q8.value("cut3r.weight_keep")->s.find("patch_embed.*") != std::string::npos);
+    // Matrices at the target type, kept ones one step up, everything else f32.
+    CHECK(type_of(f16, "enc_blocks.0.attn.qkv.weight") == GgmlType::f16);
+    CHECK(type_of(q8, "enc_blocks.0.attn.qkv.weight") == GgmlType::q8_0);
+    CHECK(type_of(q8, "dec_blocks.3.mlp.fc2.weight") == GgmlType::q8_0);
+    CHECK(type_of(q8, "patch_embed.proj.weight") == GgmlType::f16);
+    CHECK(type_of(f16, "patch_embed.proj.weight") == GgmlType::f32);
+    CHECK(type_of(q8, "head.pose_head.mlp.fc2.weight") == GgmlType::f16);
+    for (const mut3r::GgufFile* f : {&f16, &q8}) {
+      CHECK(type_of(*f, "enc_norm.weight") == GgmlType::f32);
+      CHECK(type_of(*f, "enc_blocks.0.attn.qkv.bias") == GgmlType::f32);
+      CHECK(type_of(*f, "register_tokens.weight") == GgmlType::f32);
+      CHECK(type_of(*f, "pose_retriever.mem") == GgmlType::f32);
+    }
+    if (std::string(m) == "tiny-dpt") {
+      CHECK(type_of(q8, "head.dpt_self.scratch.layer1_rn.weight") == GgmlType::f32);
+      CHECK(type_of(q8, "head.dpt_self.act_postprocess.0.1.weight") == GgmlType::f32);
+    } else {
+      CHECK(type_of(q8, "head.proj.fc1.weight") == GgmlType::q8_0);
+      CHECK(type_of(q8, "head.proj.fc2.weight") == GgmlType::f16);
+    }
+    CHECK(q8.size_bytes() < f16.size_bytes());
+    CHECK(f16.size_bytes() < f32.size_bytes());
+  }
+}
+
+TEST_CASE("storage_type: keep patterns, explicit types, the block rule") {
+  using mut3r::TensorSpec;
+  using mut3r::TensorUse;
+  mut3r::ConvertOptions q8;
+  q8.type = GgmlType::q8_0;
+  const TensorSpec qkv{"dec_blocks.0.attn.qkv.weight", {96, 32}, TensorUse::linear};
+  const TensorSpec odd{"dec_blocks.0.attn.qkv.weight", {96, 48}, TensorUse::linear};
+  const TensorSpec pe{"patch_embed.proj.weight", {64, 3, 16, 16}, TensorUse::linear};
+  const TensorSpec conv{"head.dpt_self.head.0.weight", {16, 32, 3, 3}, TensorUse::conv};
+  const TensorSpec bias{"dec_blocks.0.attn.qkv.bias", {96}, TensorUse::param};
+  CHECK(mut3r::storage_type(qkv, q8) == GgmlType::q8_0);
+  CHECK(mut3r::storage_type(odd, q8) == GgmlType::f16);  // 48 is not a multiple of 32
+  CHECK(mut3r::storage_type(pe, q8) == GgmlType::f16);   // default keep list
+  CHECK(mut3r::storage_type(conv, q8) == GgmlType::f32);
+  CHECK(mut3r::storage_type(bias, q8) == GgmlType::f32);
+  q8.keep_given = true;  // an empty list: nothing kept; the patch embedding's 16-wide rows: f16
+  CHECK(mut3r::storage_type(pe, q8) == GgmlType::f16);
+  q8.keep = {"dec_blocks.*.attn.*=f32"};
+  CHECK(mut3r::storage_type(qkv, q8) == GgmlType::f32);
+  q8.keep = {"dec_blocks.0.*"};
+  CHECK(mut3r::storage_type(qkv, q8) == GgmlType::f16);
+  mut3r::ConvertOptions f16;
+  f16.type = GgmlType::f16;
+  CHECK(mut3r::storage_type(qkv, f16) == GgmlType::f16);
+  CHECK(mut3r::storage_type(odd, f16) == GgmlType::f16);
+  CHECK(mut3r::storage_type(pe, f16) == GgmlType::f32);
+  std::string err;
+  CHECK(mut3r::check_keep_patterns({"a.*=q8_0"}, &err) == mut3r::Status::invalid_argument);
+  CHECK(err.find("a.*=q8_0") != std::string::npos);
+  CHECK(mut3r::check_keep_patterns({""}, &err) == mut3r::Status::invalid_argument);
+  CHECK(mut3r::check_keep_patterns({"=f16"}, &err) == mut3r::Status::invalid_argument);
+  CHECK(mut3r::check_keep_patterns({"head.*", "x=f16"}, &err) == mut3r::Status::ok);
+}
+
+TEST_CASE("encode_q8_0: GGUF's block rule") {
+  std::vector<float> x(64);
+  for (int i = 0; i < 64; i++) x[i] = float(i - 20) * 0.37f;
+  x[40] = 0.0f;
+  std::vector<uint8_t> b(2 * mut3r::kernels::kQ8_0BlockBytes);
+  mut3r::kernels::encode_q8_0(x.data(), 64, b.data());
+  for (int blk = 0; blk < 2; blk++) {
+    float amax = 0;
+    for (int j = 0; j < 32; j++) amax = std::max(amax, std::fabs(x[blk * 32 + j]));
+    const uint8_t* p = b.data() + blk * 34;
+    uint16_t h;
+    std::memcpy(&h, p, 2);
+    std::vector<uint16_t> want_d(1);
+    const float d = amax / 127.0f;
+    mut3r::kernels::encode_f16(&d, 1, want_d.data());
+    CHECK(h == want_d[0]);
+    for (int j = 0; j < 32; j++) {
+      const int q = int8_t(p[2 + j]);
+      CHECK(q == int(std::round(x[blk * 32 + j] / d)));
+      CHECK(std::abs(q) <= 127);
+    }
+  }
+  // An all-zero block: scale 0, values 0.
+  std::vector<float> z(32, 0.0f);
+  mut3r::kernels::encode_q8_0(z.data(), 32, b.data());
+  for (int j = 0; j < 34; j++) CHECK(b[j] == 0);
+}
+
+TEST_CASE("engine on any mix: convolution weights stored f16") {
+  // The f32 DPT model with every Conv2d weight rewritten as f16: the engine must run it (the
+  // convolution takes its converting path) and stay within the f16 limits.
+  std::string err;
+  mut3r::GgufFile src;
+  REQUIRE(src.open(model_path("tiny-dpt", ""), &err) == mut3r::Status::ok);
+  mut3r::ModelConfig cfg;
+  REQUIRE(mut3r::config_from_gguf(src, &cfg, &err) == mut3r::Status::ok);
+  mut3r::GgufWriter w;
+  for (const auto& kv : src.values()) w.set(kv.first, kv.second);
+  std::vector<std::vector<uint16_t>> halves;
+  halves.reserve(src.tensors().size());
+  int converted = 0;
+  for (const mut3r::TensorSpec& s : mut3r::expected_tensors(cfg)) {
+    const mut3r::GgufTensor* t = src.tensor(s.name);
+    REQUIRE(t);
+    if (s.use == mut3r::TensorUse::conv) {
+      halves.emplace_back(size_t(t->numel()));
+      mut3r::kernels::encode_f16(static_cast<const float*>(t->data), t->numel(), halves.back().data());
+      w.add_tensor(t->name, GgmlType::f16, t->shape, halves.back().data(), halves.back().size() * 2);
+      converted++;
+    } else {
+      w.add_tensor(t->name, t->type, t->shape, t->data, t->nbytes);
+    }
+  }
+  CHECK(converted > 20);
+  const std::string path = test::out_dir() + "/tiny-dpt-conv-f16.gguf";
+  REQUIRE_MESSAGE(w.write(path, &err) == mut3r::Status::ok, err);
+  const RunErrors e = run_against_golden("tiny-dpt", path);
+  print("tiny-dpt conv f16", e);
+  check_f16_limits(e);
+  CHECK(e.pts_self.max_abs > 0);  // the f16 weights were used
+  std::remove(path.c_str());
+}

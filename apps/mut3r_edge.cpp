@@ -20,6 +20,7 @@
 #include <vector>
 
 #include "kernels.h"
+#include "mut3r/compare.h"
 #include "mut3r/image.h"
 #include "mut3r/io.h"
 #include "mut3r/mut3r.h"
@@ -74,6 +75,11 @@ void print_usage(FILE* f) {
           "  --tau X             temperature of the motion score (default 1)\n"
           "  --gate-layers A:B   gated decoder blocks [A, B) (default 0:depth/2)\n"
           "  --gates LIST        gates to apply, any of self,state,img (default: all three)\n"
+          "  --compare REF.gguf  also run the reference model REF on the same frames (same\n"
+          "                      size, threads and gating) and print, per output, how far\n"
+          "                      MODEL's outputs are from REF's: max|d|/max|ref| and\n"
+          "                      sum|d|/sum|ref|, depth AbsRel and delta<1.25, pose deviation.\n"
+          "                      E.g. a q8_0 conversion against the f32 one on your footage.\n"
           "  -q, --quiet         print nothing but errors\n"
           "  -h, --help          show this help and exit\n"
           "\n"
@@ -141,6 +147,7 @@ struct Options {
   bool no_gate = false;
   bool gate_opts = false;  // any --gate-* given
   mut3r::GateOptions gate;
+  std::string compare;  // reference model, or empty
   bool quiet = false;
   bool help = false;
   std::vector<std::string> inputs;
@@ -262,6 +269,9 @@ Options parse_args(int argc, char** argv) {
           o.gate.layer_begin > o.gate.layer_end)
         usage_error("bad --gate-layers '" + v + "': expected A:B with 0 <= A <= B");
       o.gate_opts = true;
+    } else if (name == "--compare") {
+      o.compare = value();
+      if (o.compare.empty()) usage_error("option --compare: empty model path");
     } else if (name == "-q" || name == "--quiet") {
       no_value();
       o.quiet = true;
@@ -439,6 +449,16 @@ int run(const Options& o) {
     run_error("cannot load model " + o.model + ": " + (err.empty() ? "failed" : err));
   const mut3r::ModelConfig& cfg = model.config();
   const int patch = cfg.patch_size > 0 ? cfg.patch_size : 16;
+  mut3r::Model ref_model;
+  if (!o.compare.empty()) {
+    if (ref_model.load(o.compare, &err) != mut3r::Status::ok)
+      run_error("cannot load reference model " + o.compare + ": " + (err.empty() ? "failed" : err));
+    if (ref_model.config().patch_size != cfg.patch_size ||
+        ref_model.config().dec_depth != cfg.dec_depth)
+      run_error("--compare: " + o.compare + " is another architecture (patch size " +
+                std::to_string(ref_model.config().patch_size) + ", " +
+                std::to_string(ref_model.config().dec_depth) + " decoder blocks) than " + o.model);
+  }
 
   if (o.has_size && (o.size_w % patch != 0 || o.size_h % patch != 0))
     usage_error("bad --size " + std::to_string(o.size_w) + "x" + std::to_string(o.size_h) +
@@ -506,6 +526,11 @@ int run(const Options& o) {
   mut3r::Stream stream;
   if (stream.create(model, sopt, &err) != mut3r::Status::ok)
     run_error("cannot create a " + std::to_string(W) + "x" + std::to_string(H) + " stream: " + err);
+  mut3r::Stream ref_stream;
+  mut3r::OutputComparison comparison;
+  if (!o.compare.empty() && ref_stream.create(ref_model, sopt, &err) != mut3r::Status::ok)
+    run_error("cannot create a " + std::to_string(W) + "x" + std::to_string(H) +
+              " stream of the reference model: " + err);
 
   const size_t HW = size_t(W) * size_t(H);
   std::vector<float> chw(3 * HW);
@@ -535,7 +560,7 @@ int run(const Options& o) {
             n_frames, n_frames == 1 ? "" : "s", W, H, long_side, o.model.c_str(), g.c_str());
   }
 
-  Stat st_total, st_load, st_step, st_write;
+  Stat st_total, st_load, st_step, st_write, st_ref;
   for (int t = 0; t < n_frames; t++) {
     const Frame& fr = frames[t];
     const auto t0 = Clock::now();
@@ -562,7 +587,18 @@ int run(const Options& o) {
       run_error("frame " + fr.name + ": model step failed: " + err);
     if (out.width != W || out.height != H || !out.pts3d_in_self_view || !out.conf_self)
       run_error("frame " + fr.name + ": the engine returned no outputs of the input size");
-    const auto t2 = Clock::now();
+    auto t2 = Clock::now();
+    double ref_ms = 0;
+    if (!o.compare.empty()) {  // the reference's step is timed apart from the frame's
+      mut3r::FrameOutputs ref_out;
+      if (ref_stream.step(chw.data(), &ref_out, &err) != mut3r::Status::ok)
+        run_error("frame " + fr.name + ": reference model step failed: " + err);
+      comparison.add(out, ref_out);
+      const auto t2r = Clock::now();
+      ref_ms = ms_since(t2, t2r);
+      st_ref.add(ref_ms);
+      t2 = t2r;
+    }
 
     // World points X_w = R X_self + t (camera-to-world), conf_self > threshold.
     const float* c2w = out.camera_c2w;
@@ -621,7 +657,7 @@ int run(const Options& o) {
     const auto t3 = Clock::now();
 
     const double extra = t == 0 ? first_load_ms : 0.0;
-    const double total = ms_since(t0, t3) + extra;
+    const double total = ms_since(t0, t3) + extra - ref_ms;
     st_total.add(total);
     st_load.add(ms_since(t0, t1) + extra);
     st_step.add(ms_since(t1, t2));
@@ -648,10 +684,20 @@ int run(const Options& o) {
             st_step.mean(), st_step.min, st_step.max);
     fprintf(stderr, "  write outputs    mean %8.1f ms  min %8.1f ms  max %8.1f ms\n",
             st_write.mean(), st_write.min, st_write.max);
+    if (!o.compare.empty())
+      fprintf(stderr, "  reference step   mean %8.1f ms  min %8.1f ms  max %8.1f ms\n",
+              st_ref.mean(), st_ref.min, st_ref.max);
     fprintf(stderr, "  kernels %s, %d threads\n", mut3r::kernels::isa_name(), mut3r::kernels::max_threads());
     fprintf(stderr, "  arena %zu bytes (%.1f MiB), weights %zu bytes, peak RSS %.1f MiB\n",
             stream.arena_bytes(), double(stream.arena_bytes()) / (1024.0 * 1024.0),
             model.weight_bytes(), peak_rss_mib());
+  }
+  if (!o.compare.empty()) {  // the result asked for: on stdout, also with --quiet
+    printf("compare: %s against %s, %d frame%s (max rel = max|d|/max|ref|, mean rel = "
+           "sum|d|/sum|ref|)\n%s",
+           o.model.c_str(), o.compare.c_str(), comparison.frames(), comparison.frames() == 1 ? "" : "s",
+           comparison.report().c_str());
+    fflush(stdout);
   }
   return kExitOk;
 }

@@ -8,6 +8,7 @@ add_library(mut3r STATIC
   model.cpp
   stream.cpp
   c_api.cpp
+  compare.cpp
   image.cpp
   io_npy.cpp
   io_formats.cpp

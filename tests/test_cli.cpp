@@ -608,3 +608,42 @@ TEST_CASE("cli: explicit frame list, --size, --quiet, nested new output folder")
   REQUIRE(ev != std::string::npos);
   CHECK(strtoull(ply.c_str() + ev + 15, nullptr, 10) == 6ull * 80 * 48);
 }
+
+TEST_CASE("cli: --compare against a reference model") {
+  const std::string model = "tiny-dpt";
+  REQUIRE_MESSAGE(exists(gguf(model)), "run convert_golden_models first");
+  const std::string q8 = gguf("tiny-dpt-q8_0");
+  REQUIRE(exists(q8));
+  const std::string d = fresh_dir("compare");
+  auto value_after = [](const std::string& text, const std::string& key) {
+    const size_t at = text.find(key);
+    REQUIRE_MESSAGE(at != std::string::npos, "no '" << key << "' in: " << text);
+    return strtod(text.c_str() + at + key.size(), nullptr);
+  };
+  // Against itself: every deviation is exactly zero.
+  Run r = run_edge({"-m", gguf(model), "--compare", gguf(model), "-o", d + "/self", "-q",
+                    golden(model) + "/frames"}, d);
+  REQUIRE_MESSAGE((r.exited && r.code == 0), describe(r));
+  CHECK(r.out.find("6 frames") != std::string::npos);
+  CHECK(value_after(r.out, "pts3d_in_self_view") == 0.0);
+  CHECK(value_after(r.out, "AbsRel ") == 0.0);
+  CHECK(value_after(r.out, "delta<1.25 ") == 100.0);
+  CHECK(value_after(r.out, "translation max ") == 0.0);
+  CHECK(value_after(r.out, "motion") == 0.0);
+
+  // q8_0 against f32: small, nonzero, and the same numbers the library computes.
+  r = run_edge({"-m", q8, "--compare", gguf(model), "-o", d + "/q8", "-q", golden(model) + "/frames"}, d);
+  REQUIRE_MESSAGE((r.exited && r.code == 0), describe(r));
+  const double pts = value_after(r.out, "pts3d_in_self_view");
+  CHECK(pts > 0.0);
+  CHECK(pts < 0.2);
+  CHECK(value_after(r.out, "conf ") > 0.0);
+  CHECK(value_after(r.out, "translation max ") > 0.0);
+  // The outputs written are MODEL's (the q8_0 ones), not the reference's.
+  CHECK(exists(d + "/q8/trajectory.txt"));
+
+  r = run_edge({"-m", q8, "--compare", d + "/missing.gguf", "-o", d + "/x", golden(model) + "/frames"}, d);
+  CHECK(r.exited);
+  CHECK(r.code == 1);
+  CHECK(r.err.find("reference model") != std::string::npos);
+}

@@ -13,6 +13,7 @@
 #include "convert.h"
 #include "gguf.h"
 #include "kernels.h"
+#include "mut3r/compare.h"
 #include "mut3r/mut3r.h"
 #include "test_util.h"
 
@@ -260,4 +261,52 @@ TEST_CASE("engine on any mix: convolution weights stored f16") {
   check_f16_limits(e);
   CHECK(e.pts_self.max_abs > 0);  // the f16 weights were used
   std::remove(path.c_str());
+}
+
+TEST_CASE("OutputComparison: deviations on synthetic outputs") {
+  const int W = 4, H = 2, HW = W * H;
+  std::vector<float> pr(3 * HW), pa(3 * HW), cr(HW, 2.0f), ca(HW, 2.0f);
+  for (int i = 0; i < HW; i++) {
+    pr[3 * i] = pr[3 * i + 1] = 0.0f;
+    pr[3 * i + 2] = 1.0f + i;                         // depth 1..8
+    pa[3 * i] = pa[3 * i + 1] = 0.0f;
+    pa[3 * i + 2] = (1.0f + i) * (i < 6 ? 1.1f : 1.3f);  // 10% off, two pixels 30% off
+  }
+  ca[0] = 3.0f;  // one confidence 1 off
+  mut3r::FrameOutputs a, r;
+  a.width = r.width = W;
+  a.height = r.height = H;
+  a.pts3d_in_self_view = pa.data();
+  r.pts3d_in_self_view = pr.data();
+  a.conf_self = ca.data();
+  r.conf_self = cr.data();
+  const float q90[4] = {std::sqrt(0.5f), 0.0f, 0.0f, std::sqrt(0.5f)};  // 90 degrees about z
+  r.camera_pose[3] = 1.0f;                                             // identity
+  a.camera_pose[0] = 3.0f;
+  a.camera_pose[1] = 4.0f;
+  for (int i = 0; i < 4; i++) a.camera_pose[3 + i] = -q90[i];  // -q: the same rotation
+  a.camera_c2w[5] = 0.5f;
+  mut3r::OutputComparison c;
+  c.add(a, r);
+  using C = mut3r::OutputComparison;
+  double sum_d = 0, sum_r = 0;
+  for (int i = 0; i < HW; i++) {
+    sum_d += std::fabs(pa[3 * i + 2] - pr[3 * i + 2]);
+    sum_r += pr[3 * i + 2];
+  }
+  CHECK(c.map(C::pts_self).mean_rel() == doctest::Approx(sum_d / sum_r));
+  CHECK(c.map(C::pts_self).max_rel() == doctest::Approx((8 * 1.3 - 8) / 8));
+  CHECK(c.map(C::conf_self).max_rel() == doctest::Approx(0.5));
+  CHECK(c.map(C::conf_self).mean_rel() == doctest::Approx(1.0 / 16));
+  CHECK(c.map(C::pts_other).count == 0);  // not given: skipped
+  CHECK(c.depth_abs_rel() == doctest::Approx((6 * 0.1 + 2 * 0.3) / 8).epsilon(1e-5));
+  CHECK(c.depth_delta125() == doctest::Approx(6.0 / 8));
+  CHECK(c.trans_max() == doctest::Approx(5.0));
+  CHECK(c.rot_max_deg() == doctest::Approx(90.0).epsilon(1e-4));
+  CHECK(c.c2w_max_abs() == doctest::Approx(0.5));
+  CHECK(c.frames() == 1);
+  const std::string rep = c.report();
+  CHECK(rep.find("pts3d_in_self_view") != std::string::npos);
+  CHECK(rep.find("pts3d_in_other_view") == std::string::npos);
+  CHECK(rep.find("delta<1.25 75.0000%") != std::string::npos);
 }

@@ -28,21 +28,11 @@
 #include <vector>
 
 #include "frame_macs.h"
+#include "gguf.h"
 #include "kernels.h"
+#include "kernels_internal.h"
 #include "mut3r/image.h"
 #include "mut3r/mut3r.h"
-
-// The kernel variant in use. Kernel libraries with run-time instruction-set dispatch declare
-// a non-template kernels::isa_name(), which overload resolution prefers to this fallback; the
-// fallback names the portable scalar reference, the only variant of libraries without one.
-namespace mut3r {
-namespace kernels {
-template <class T = void>
-const char* isa_name(T* = nullptr) {
-  return "generic";
-}
-}  // namespace kernels
-}  // namespace mut3r
 
 namespace {
 
@@ -255,6 +245,11 @@ int main(int argc, char** argv) {
   std::printf("kernels: %s%s\n", isa.c_str(),
               isa == "generic" ? " (the portable scalar reference, kernels/*_generic.cpp)" : "");
   std::printf("load average at start: %s\n", load_average().c_str());
+  // This machine's fp32 peak, measured now and again at the end (the better one counts): the
+  // register-resident FMA loop of the kernel variant in use.
+  const mut3r::kernels::IsaTable& isa_table = mut3r::kernels::active_isa();
+  isa_table.peak_f32_gflops(mut3r::kernels::max_threads());
+  double peak = isa_table.peak_f32_gflops(mut3r::kernels::max_threads());
   check_macs();
 
   mut3r::Model model;
@@ -266,6 +261,26 @@ int main(int argc, char** argv) {
   }
   const double load_ms = ms_since(tl);
   const mut3r::ModelConfig& cfg = model.config();
+  std::string weight_types;  // tensors and bytes per storage type
+  {
+    mut3r::GgufFile f;
+    if (f.open(model_path, &err) == mut3r::Status::ok) {
+      size_t n[9] = {}, bytes[9] = {};
+      for (const mut3r::GgufTensor& t : f.tensors()) {
+        n[uint32_t(t.type)]++;
+        bytes[uint32_t(t.type)] += t.nbytes;
+      }
+      for (mut3r::GgmlType t : {mut3r::GgmlType::f32, mut3r::GgmlType::f16, mut3r::GgmlType::q8_0})
+        if (n[uint32_t(t)]) {
+          char b[96];
+          std::snprintf(b, sizeof b, "%s%zu %s (%.1f MiB)", weight_types.empty() ? "" : ", ",
+                        n[uint32_t(t)], mut3r::ggml_type_name(t), double(bytes[uint32_t(t)]) / 1048576.0);
+          weight_types += b;
+        }
+      const mut3r::GgufValue* wt = f.value("cut3r.weight_type");
+      if (wt) weight_types = "--type " + wt->s + ": " + weight_types;
+    }
+  }
 
   // Model input: the camera image through CUT3R's preprocessing.
   const int long_side = W > 0 ? (W == 224 && H == 224 ? 224 : std::max(W, H)) : cfg.train_size;
@@ -290,6 +305,7 @@ int main(int argc, char** argv) {
   std::printf("  encoder %dx%d (%d heads), decoder %dx%d (%d / %d heads), state %d, memory %dx%d\n",
               cfg.enc_dim, cfg.enc_depth, cfg.enc_heads, cfg.dec_dim, cfg.dec_depth, cfg.dec_heads,
               cfg.state_heads, cfg.state_size, cfg.mem_size, cfg.mem_dim);
+  std::printf("  weights: %s\n", weight_types.c_str());
   std::printf("input: %dx%d camera RGB8 -> %dx%d model input (long side %d, %s); %d warmup + %d "
               "timed frames per mode, %s\n",
               cam_w, cam_h, W, H, long_side,
@@ -390,14 +406,17 @@ int main(int argc, char** argv) {
   }
 
   const int nthreads = mut3r::kernels::max_threads();
+  peak = std::max(peak, isa_table.peak_f32_gflops(nthreads));
+  std::printf("\nmeasured fp32 peak: %.1f GFLOP/s (%s FMA loop, %d threads; best of start and end)\n",
+              peak, isa_table.name, nthreads);
   std::printf("\nms/frame, mean / min over %d frames; total = preprocessing + Stream::step wall "
-              "time; GFLOP/s = 2 x analytic MACs / step time (mean); cpu = process CPU time / "
+              "time; GFLOP/s = 2 x analytic MACs / step time (mean), %%peak of the fp32 peak above; cpu = process CPU time / "
               "(step wall time x %d threads), below ~95%% when other processes took the cores "
               "(contention for caches or a shared physical core does not show)\n",
               frames, nthreads);
-  std::printf("%-10s %17s %17s %17s %17s %17s %17s %19s %8s %5s %6s %9s %10s %12s\n", "mode",
+  std::printf("%-10s %17s %17s %17s %17s %17s %17s %19s %8s %6s %5s %6s %9s %10s %12s\n", "mode",
               "preproc", "encoder", "retriever", "probe", "decoder", "heads", "total", "GFLOP/s",
-              "cpu", "gated", "arena MiB", "weight MiB", "peak RSS MiB");
+              "%peak", "cpu", "gated", "arena MiB", "weight MiB", "peak RSS MiB");
   auto cell = [](const Acc& a) {
     char b[48];
     if (a.mean() >= 1000.0)
@@ -411,10 +430,10 @@ int main(int argc, char** argv) {
     const double cpu = r.step.sum > 0 ? 100.0 * r.cpu_ms / (r.step.sum * nthreads) : 0.0;
     char gated[16];
     std::snprintf(gated, sizeof gated, "%d/%d", r.gated, r.total.n);
-    std::printf("%-10s %17s %17s %17s %17s %17s %17s %19s %8.2f %4.0f%% %6s %9.1f %10.1f %12.1f\n",
+    std::printf("%-10s %17s %17s %17s %17s %17s %17s %19s %8.2f %5.1f%% %4.0f%% %6s %9.1f %10.1f %12.1f\n",
                 r.name.c_str(), cell(r.pre).c_str(), cell(r.enc).c_str(), cell(r.retr).c_str(),
                 cell(r.probe).c_str(), cell(r.dec).c_str(), cell(r.heads).c_str(),
-                cell(r.total).c_str(), gflops, cpu, gated, double(r.arena) / 1048576.0,
+                cell(r.total).c_str(), gflops, 100.0 * gflops / peak, cpu, gated, double(r.arena) / 1048576.0,
                 double(model.weight_bytes()) / 1048576.0, double(r.rss_kib) / 1024.0);
   }
 

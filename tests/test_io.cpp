@@ -18,20 +18,7 @@
 #include "mut3r/io.h"
 #include "mut3r/mut3r_c.h"
 
-// stb_image only decodes here (checking our encoder); static so that it cannot clash with a
-// copy inside the library.
-#define STB_IMAGE_STATIC
-#define STB_IMAGE_IMPLEMENTATION
-#if defined(__GNUC__)
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wunused-function"
-#pragma GCC diagnostic ignored "-Wmissing-field-initializers"
-#pragma GCC diagnostic ignored "-Wsign-compare"
-#endif
-#include <stb/stb_image.h>
-#if defined(__GNUC__)
-#pragma GCC diagnostic pop
-#endif
+#include "test_stb.h"
 
 using mut3r::Status;
 

@@ -510,41 +510,34 @@ void GgufWriter::set(const std::string& key, const GgufValue& v) {
     }
   kv_.emplace_back(key, v);
 }
-void GgufWriter::set_u32(const std::string& key, uint32_t v) {
+// One value of each kind (the setters below are its shorthands).
+namespace {
+template <class F>
+GgufValue make_value(GgufValue::Kind kind, F fill) {
   GgufValue x;
-  x.kind = GgufValue::u32;
-  x.u = v;
-  set(key, x);
+  x.kind = kind;
+  fill(&x);
+  return x;
+}
+}  // namespace
+
+void GgufWriter::set_u32(const std::string& key, uint32_t v) {
+  set(key, make_value(GgufValue::u32, [&](GgufValue* x) { x->u = v; }));
 }
 void GgufWriter::set_i32(const std::string& key, int32_t v) {
-  GgufValue x;
-  x.kind = GgufValue::i32;
-  x.i = v;
-  set(key, x);
+  set(key, make_value(GgufValue::i32, [&](GgufValue* x) { x->i = v; }));
 }
 void GgufWriter::set_f32(const std::string& key, float v) {
-  GgufValue x;
-  x.kind = GgufValue::f32;
-  x.f = v;
-  set(key, x);
+  set(key, make_value(GgufValue::f32, [&](GgufValue* x) { x->f = v; }));
 }
 void GgufWriter::set_bool(const std::string& key, bool v) {
-  GgufValue x;
-  x.kind = GgufValue::boolean;
-  x.b = v;
-  set(key, x);
+  set(key, make_value(GgufValue::boolean, [&](GgufValue* x) { x->b = v; }));
 }
 void GgufWriter::set_str(const std::string& key, const std::string& v) {
-  GgufValue x;
-  x.kind = GgufValue::str;
-  x.s = v;
-  set(key, x);
+  set(key, make_value(GgufValue::str, [&](GgufValue* x) { x->s = v; }));
 }
 void GgufWriter::set_arr_i32(const std::string& key, const std::vector<int32_t>& v) {
-  GgufValue x;
-  x.kind = GgufValue::arr_i32;
-  x.ai = v;
-  set(key, x);
+  set(key, make_value(GgufValue::arr_i32, [&](GgufValue* x) { x->ai = v; }));
 }
 
 void GgufWriter::add_tensor(const std::string& name, GgmlType type,

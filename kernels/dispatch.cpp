@@ -321,8 +321,13 @@ void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float*
   active_isa().conv_transpose_k_eq_s(in, c_in, h, w, weight, bias, c_out, k, out);
 }
 
+void upsample2x_bilinear_ac(const Upsample2xArgs& a) { active_isa().upsample2x_bilinear_ac(a); }
+
 void upsample2x_bilinear_ac(const float* in, int C, int h, int w, float* out) {
-  active_isa().upsample2x_bilinear_ac(in, C, h, w, out);
+  Upsample2xArgs a;
+  a.in = in; a.C = C; a.h = h; a.w = w;
+  a.out = out;
+  upsample2x_bilinear_ac(a);
 }
 
 }  // namespace kernels

@@ -100,7 +100,15 @@ void rope2d(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim, cons
 
 // 2-D convolution, square kernel k, stride s, zero padding p. Weight [Cout, Cin*k*k] (PyTorch
 // [Cout, Cin, k, k] flattened). Optional: relu_input applies ReLU to the input on the fly;
-// residual (same shape as out) is added at the end. bias may be null.
+// residual (dense [Cout, h_out, w_out]) is added at the end. bias may be null.
+//
+// Bands of rows (to run a convolution over a tall map a few rows at a time): `in` may hold
+// rows [in_row0, in_row0 + h_in) of the input map and `out` get rows [out_row0, out_row0 +
+// h_out) of the output map, channel c of each at c * in_plane / c * out_plane floats (0:
+// dense, h_in * w_in and h_out * w_out). Output map row y reads input map rows
+// y * stride - pad + ky; those outside the band read as zeros, so the band must hold every
+// such row the map has. Each output value is then the same, bit for bit, as in one call over
+// the whole map.
 struct Conv2dArgs {
   const float* in = nullptr; int c_in = 0, h_in = 0, w_in = 0;
   Matrix weight; const float* bias = nullptr;
@@ -109,6 +117,8 @@ struct Conv2dArgs {
   bool relu_input = false;
   bool relu_output = false;
   const float* residual = nullptr;
+  int in_row0 = 0, out_row0 = 0;
+  int64_t in_plane = 0, out_plane = 0;
 };
 void conv2d(const Conv2dArgs& a);
 
@@ -119,6 +129,23 @@ void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float*
 
 // Bilinear x2 upsampling, align_corners=True, [C, h, w] -> [C, 2h, 2w].
 void upsample2x_bilinear_ac(const float* in, int C, int h, int w, float* out);
+
+// The same upsampling, output rows [out_row0, out_row1) only, from and to row bands of the
+// maps: `in` holds input rows from in_row0 on (channel c at c * in_plane floats; it must hold
+// the rows upsample2x_ac_input_rows() names), `out` gets the output rows (channel c at
+// c * out_plane). Values are the same, bit for bit, as those rows of the whole-map call.
+struct Upsample2xArgs {
+  const float* in = nullptr; int C = 0, h = 0, w = 0;  // the whole input map is [C, h, w]
+  int in_row0 = 0; int64_t in_plane = 0;               // 0: h * w
+  float* out = nullptr;
+  int out_row0 = 0, out_row1 = -1;                      // -1: 2h
+  int64_t out_plane = 0;                                // 0: (out_row1 - out_row0) * 2w
+};
+void upsample2x_bilinear_ac(const Upsample2xArgs& a);
+
+// Input rows [*lo, *hi) that output rows [out_row0, out_row1) of the x2 upsampling of an
+// h-row map read.
+void upsample2x_ac_input_rows(int h, int out_row0, int out_row1, int* lo, int* hi);
 
 // --- misc ---------------------------------------------------------------------------------
 

@@ -41,7 +41,7 @@ void rope2d_generic(float* x, int64_t rows, int64_t ldx, int n_heads, int head_d
 void conv2d_generic(const Conv2dArgs& a);
 void conv_transpose_k_eq_s_generic(const float* in, int c_in, int h, int w, const float* weight,
                                    const float* bias, int c_out, int k, float* out);
-void upsample2x_bilinear_ac_generic(const float* in, int C, int h, int w, float* out);
+void upsample2x_bilinear_ac_generic(const Upsample2xArgs& a);
 
 // --- Q8_0 activations ------------------------------------------------------------------------
 //
@@ -79,7 +79,7 @@ struct IsaTable {
                  const int32_t* pos, float base, float f0, bool fp16_round_io);
   void (*conv_transpose_k_eq_s)(const float* in, int c_in, int h, int w, const float* weight,
                                 const float* bias, int c_out, int k, float* out);
-  void (*upsample2x_bilinear_ac)(const float* in, int C, int h, int w, float* out);
+  void (*upsample2x_bilinear_ac)(const Upsample2xArgs& a);
   // Name of the int8 dot-product path ("scalar", "avx512-vnni", "avx-vnni", "avx2-maddubs",
   // "neon-widening", "neon-sdot").
   const char* int8_path;

@@ -382,6 +382,9 @@ struct Body {
     if (a.weight.type != WeightType::f32) return conv2d_generic(a);
     const int k = a.k, KK = k * k, s = a.stride;
     const int64_t HWo = int64_t(a.h_out) * a.w_out, K = int64_t(a.c_in) * KK;
+    const int64_t in_plane = a.in_plane ? a.in_plane : int64_t(a.h_in) * a.w_in;
+    const int64_t out_plane = a.out_plane ? a.out_plane : HWo;
+    const int row_shift = a.out_row0 * s - a.in_row0;  // output row y -> band row y*s + shift
     Epi e;
     e.bias_row = a.bias;
     e.relu = a.relu_output;
@@ -404,12 +407,12 @@ struct Body {
       int ci = int(k0 / KK), ky = int(k0 % KK) / k, kx = int(k0 % KK) % k;
       for (int kk = 0; kk < kc; kk++, kx++) {
         if (kx == k) { kx = 0; if (++ky == k) { ky = 0; ci++; } }
-        const float* plane = in + int64_t(ci) * a.h_in * a.w_in;
+        const float* plane = in + int64_t(ci) * in_plane;
         float* dst = bp + int64_t(kk) * NR;
         for (int ri = 0; ri < nruns; ri++) {
           const Run& run = runs[ri];
           const int len = run.len;
-          const int iy = run.y * s - a.pad + ky;
+          const int iy = run.y * s + row_shift - a.pad + ky;
           float* d = dst + run.j;
           if (iy < 0 || iy >= a.h_in) {
             for (int i = 0; i < len; i++) d[i] = 0.0f;
@@ -442,8 +445,8 @@ struct Body {
         for (int j = nc; j < NR; j++) dst[j] = 0.0f;
       }
     };
-    gemm(a.c_out, HWo, K, static_cast<const float*>(a.weight.data), K, a.out, HWo, false, e, pack,
-         Order::panel_outer, Tr::KC_CONV);
+    gemm(a.c_out, HWo, K, static_cast<const float*>(a.weight.data), K, a.out, out_plane, false, e,
+         pack, Order::panel_outer, Tr::KC_CONV);
   }
 
   // ---- conv_transpose (k == s) as one GEMM per call -----------------------------------------
@@ -493,12 +496,15 @@ struct Body {
     }
   }
 
-  static void upsample2x_bilinear_ac(const float* in, int C, int h, int w, float* out) {
-    const int Ho = 2 * h, Wo = 2 * w;
-    if (Wo > 8192 || h <= 0 || w <= 0) return upsample2x_bilinear_ac_generic(in, C, h, w, out);
+  static void upsample2x_bilinear_ac(const Upsample2xArgs& a) {
+    const int C = a.C, h = a.h, w = a.w, Ho = 2 * h, Wo = 2 * w;
+    if (Wo > 8192 || h <= 0 || w <= 0) return upsample2x_bilinear_ac_generic(a);
+    const int r0 = a.out_row0, r1 = a.out_row1 < 0 ? Ho : a.out_row1, rows = r1 - r0;
+    const int64_t in_plane = a.in_plane ? a.in_plane : int64_t(h) * w;
+    const int64_t out_plane = a.out_plane ? a.out_plane : int64_t(rows) * Wo;
     const float sy = Ho > 1 ? float(h - 1) / float(Ho - 1) : 0.0f;
     const float sx = Wo > 1 ? float(w - 1) / float(Wo - 1) : 0.0f;
-#pragma omp parallel num_threads(threads_for(double(C) * Ho * Wo * 4))
+#pragma omp parallel num_threads(threads_for(double(C) * rows * Wo * 4))
     {
       int32_t x0[8192];  // per output column: left input column and its weight
       float lx[8192];
@@ -509,20 +515,20 @@ struct Body {
       }
       alignas(64) float row[4096 + 16];  // the vertically blended input row
       int64_t lo, hi;
-      split_range(int64_t(C) * Ho, team_id(), team_size(), 1, &lo, &hi);
+      split_range(int64_t(C) * rows, team_id(), team_size(), 1, &lo, &hi);
       for (int64_t item = lo; item < hi; item++) {  // one output row of one channel
-        const int c = int(item / Ho), oy = int(item % Ho);
+        const int c = int(item / rows), oy = r0 + int(item % rows);
         const float fy = sy * float(oy);
         const int y0 = std::min(int(fy), h - 1), y1 = std::min(y0 + 1, h - 1);
         const float ly1 = fy - float(y0), ly0 = 1.0f - ly1;
-        const float* r0 = in + (int64_t(c) * h + y0) * w;
-        const float* r1 = in + (int64_t(c) * h + y1) * w;
+        const float* upper = a.in + int64_t(c) * in_plane + int64_t(y0 - a.in_row0) * w;
+        const float* lower = a.in + int64_t(c) * in_plane + int64_t(y1 - a.in_row0) * w;
         int x = 0;
         for (; x + W <= w; x += W)
-          (V::load_unaligned(r0 + x) * V(ly0) + V::load_unaligned(r1 + x) * V(ly1)).store_aligned(row + x);
-        for (; x < w; x++) row[x] = r0[x] * ly0 + r1[x] * ly1;
+          (V::load_unaligned(upper + x) * V(ly0) + V::load_unaligned(lower + x) * V(ly1)).store_aligned(row + x);
+        for (; x < w; x++) row[x] = upper[x] * ly0 + lower[x] * ly1;
         row[w] = row[w - 1];
-        float* o = out + (int64_t(c) * Ho + oy) * Wo;
+        float* o = a.out + int64_t(c) * out_plane + int64_t(oy - r0) * Wo;
         int ox = 0;  // (a gather version measured slower than this scalar loop on Zen 5)
         for (; ox < Wo; ox++) {
           const float* rr = row + x0[ox];

@@ -596,3 +596,107 @@ TEST_CASE("conv_transpose (kernel == stride) and bilinear x2 with align_corners,
     }
   });
 }
+
+namespace {
+
+// A row band of a [C, h, w] map, rows [r0, r1), in a buffer whose channels are `gap` rows of
+// NaN apart, with NaN rows before the first and after the last: a kernel reading any row the
+// band does not hold produces NaN.
+struct GuardedBand {
+  std::vector<float> buf;
+  int64_t plane = 0;
+  const float* data = nullptr;
+  GuardedBand(const std::vector<float>& map, int C, int w, int h, int r0, int r1, int gap = 2) {
+    const int rows = r1 - r0;
+    plane = int64_t(rows + gap) * w;
+    buf.assign(size_t(C * plane + 2 * gap * w), NAN);
+    float* base = buf.data() + gap * w;
+    for (int c = 0; c < C; c++)
+      for (int y = r0; y < r1; y++)
+        std::memcpy(base + c * plane + int64_t(y - r0) * w, map.data() + (size_t(c) * h + y) * w,
+                    sizeof(float) * size_t(w));
+    data = base;
+  }
+};
+
+bool same_bits(const std::vector<float>& a, const std::vector<float>& b) {
+  return a.size() == b.size() && std::memcmp(a.data(), b.data(), sizeof(float) * a.size()) == 0;
+}
+
+}  // namespace
+
+TEST_CASE("conv2d and bilinear x2 by row bands: the whole map's values bit for bit, every variant") {
+  struct S { int cin, cout, h, w, kk, stride; };
+  const S shapes[] = {{5, 7, 11, 13, 3, 1}, {4, 6, 9, 70, 3, 1}, {6, 5, 12, 9, 3, 2}, {9, 3, 7, 33, 1, 1}};
+  for_each_isa([&] {
+    for (S s : shapes) {
+      CAPTURE(s.cin); CAPTURE(s.cout); CAPTURE(s.h); CAPTURE(s.w); CAPTURE(s.kk); CAPTURE(s.stride);
+      const int pad = s.kk / 2;
+      const int ho = (s.h + 2 * pad - s.kk) / s.stride + 1, wo = (s.w + 2 * pad - s.kk) / s.stride + 1;
+      const auto in = randn(size_t(s.cin) * s.h * s.w, 71);
+      const auto w = randn(size_t(s.cout) * s.cin * s.kk * s.kk, 72);
+      const auto b = randn(size_t(s.cout), 73);
+      k::Conv2dArgs a;
+      a.c_in = s.cin; a.w_in = s.w;
+      a.weight = k::Matrix{k::WeightType::f32, w.data(), s.cout, int64_t(s.cin) * s.kk * s.kk};
+      a.bias = b.data();
+      a.k = s.kk; a.stride = s.stride; a.pad = pad;
+      a.c_out = s.cout; a.w_out = wo;
+      a.relu_input = true;
+      a.relu_output = true;
+      std::vector<float> whole(size_t(s.cout) * ho * wo);
+      k::Conv2dArgs full = a;
+      full.in = in.data(); full.h_in = s.h;
+      full.out = whole.data(); full.h_out = ho;
+      k::conv2d(full);
+      for (int band : {1, 2, 3, 5}) {
+        for (int extra_above = 0; extra_above < 2; extra_above++) {
+          CAPTURE(band); CAPTURE(extra_above);
+          std::vector<float> banded(whole.size(), -1.0f);
+          for (int o0 = 0; o0 < ho; o0 += band) {
+            const int o1 = std::min(ho, o0 + band);
+            // The input rows these output rows read, clipped to the map (and one more above).
+            const int i0 = std::max(0, o0 * s.stride - pad - extra_above);
+            const int i1 = std::min(s.h, (o1 - 1) * s.stride - pad + s.kk);
+            GuardedBand g(in, s.cin, s.w, s.h, i0, i1);
+            k::Conv2dArgs c = a;
+            c.in = g.data; c.h_in = i1 - i0; c.in_row0 = i0; c.in_plane = g.plane;
+            c.out = banded.data() + int64_t(o0) * wo; c.h_out = o1 - o0; c.out_row0 = o0;
+            c.out_plane = int64_t(ho) * wo;
+            k::conv2d(c);
+          }
+          CHECK(same_bits(banded, whole));
+        }
+      }
+    }
+    for (int h : {1, 2, 3, 7, 12}) {
+      for (int w : {1, 5, 9}) {
+        CAPTURE(h); CAPTURE(w);
+        const int C = 3, Ho = 2 * h, Wo = 2 * w;
+        const auto in = randn(size_t(C) * h * w, 74);
+        std::vector<float> whole(size_t(C) * Ho * Wo);
+        k::upsample2x_bilinear_ac(in.data(), C, h, w, whole.data());
+        for (int band : {1, 2, 3, 4, 7}) {
+          CAPTURE(band);
+          std::vector<float> banded(whole.size(), -1.0f);
+          for (int o0 = 0; o0 < Ho; o0 += band) {
+            const int o1 = std::min(Ho, o0 + band);
+            int lo = -1, hi = -1;
+            k::upsample2x_ac_input_rows(h, o0, o1, &lo, &hi);
+            REQUIRE(0 <= lo);
+            REQUIRE(lo < hi);
+            REQUIRE(hi <= h);
+            CHECK(hi - lo <= (o1 - o0) / 2 + 2);  // a band needs about half its rows, plus one
+            GuardedBand g(in, C, w, h, lo, hi);
+            k::Upsample2xArgs u;
+            u.in = g.data; u.C = C; u.h = h; u.w = w; u.in_row0 = lo; u.in_plane = g.plane;
+            u.out = banded.data() + int64_t(o0) * Wo; u.out_row0 = o0; u.out_row1 = o1;
+            u.out_plane = int64_t(Ho) * Wo;
+            k::upsample2x_bilinear_ac(u);
+          }
+          CHECK(same_bits(banded, whole));
+        }
+      }
+    }
+  });
+}

@@ -7,6 +7,7 @@
 #include "gguf.h"
 #include "kernels.h"
 #include "model.h"
+#include "weights.h"
 #include "mut3r/mut3r.h"
 
 namespace mut3r {
@@ -72,7 +73,8 @@ const ModelWeights& Model::weights() const { return *weights_; }
 // Stream
 
 struct Stream::Impl {
-  const Model* model = nullptr;
+  const ModelConfig* cfg = nullptr;
+  const ModelWeights* weights = nullptr;
   StreamOptions opt;
   Arena arena;
   StreamState state;
@@ -84,7 +86,7 @@ struct Stream::Impl {
   int gh = 0, gw = 0;
 
   Ctx ctx() {
-    Ctx c{arena, model->config(), model->weights(), resolve_gate(opt.gate, model->config())};
+    Ctx c{arena, *cfg, *weights, resolve_gate(opt.gate, *cfg)};
     c.tap = opt.tap;
     c.tap_user = opt.tap_user;
     c.H = opt.height;
@@ -102,9 +104,8 @@ Stream::~Stream() = default;
 
 namespace {
 
-Status check_options(const Model& model, const StreamOptions& opt, std::string* err) {
-  if (!model.loaded()) return fail(err, Status::invalid_argument, "model is not loaded");
-  const int p = model.config().patch_size;
+Status check_options(const ModelConfig& cfg, const StreamOptions& opt, std::string* err) {
+  const int p = cfg.patch_size;
   if (opt.width <= 0 || opt.height <= 0 || opt.width % p || opt.height % p)
     return fail(err, Status::invalid_argument,
                 "input size " + std::to_string(opt.width) + "x" + std::to_string(opt.height) +
@@ -113,8 +114,8 @@ Status check_options(const Model& model, const StreamOptions& opt, std::string* 
     return fail(err, Status::invalid_argument, "input size is larger than 8192 pixels");
   if (opt.threads < 0) return fail(err, Status::invalid_argument, "threads must be >= 0");
   const GateOptions& g = opt.gate;
-  const int D = model.config().dec_depth;
-  const GateParams gp = resolve_gate(g, model.config());
+  const int D = cfg.dec_depth;
+  const GateParams gp = resolve_gate(g, cfg);
   if (g.enabled) {
     if (!(g.beta >= 0.0f) || !std::isfinite(g.beta))
       return fail(err, Status::invalid_argument, "gate beta must be a finite value >= 0");
@@ -128,6 +129,20 @@ Status check_options(const Model& model, const StreamOptions& opt, std::string* 
                   "score layers must be a non-empty range within 0:" + std::to_string(D));
   }
   return Status::ok;
+}
+
+Status check_options(const Model& model, const StreamOptions& opt, std::string* err) {
+  if (!model.loaded()) return fail(err, Status::invalid_argument, "model is not loaded");
+  return check_options(model.config(), opt, err);
+}
+
+void init_impl(Stream::Impl& im, const ModelConfig& cfg, const ModelWeights& w,
+               const StreamOptions& opt) {
+  im.cfg = &cfg;
+  im.weights = &w;
+  im.opt = opt;
+  im.gh = opt.height / cfg.patch_size;
+  im.gw = opt.width / cfg.patch_size;
 }
 
 // Plans persistent buffers + one frame; returns the peak and the persistent mark.
@@ -149,10 +164,25 @@ Status Stream::plan_arena_bytes(const Model& model, const StreamOptions& opt, si
   Status s = check_options(model, opt, err);
   if (s != Status::ok) return s;
   Impl im;
-  im.model = &model;
-  im.opt = opt;
-  im.gh = opt.height / model.config().patch_size;
-  im.gw = opt.width / model.config().patch_size;
+  init_impl(im, model.config(), model.weights(), opt);
+  if (opt.threads > 0) kernels::set_threads(opt.threads);
+  size_t persistent = 0;
+  *bytes = plan_bytes(im, &persistent);
+  return Status::ok;
+}
+
+Status Stream::plan_arena_bytes(const ModelConfig& cfg, const StreamOptions& opt, size_t* bytes,
+                                std::string* err) {
+  std::string e;
+  if (!validate_config(cfg, &e))
+    return fail(err, Status::invalid_argument, "bad model config: " + e);
+  Status s = check_options(cfg, opt, err);
+  if (s != Status::ok) return s;
+  ModelWeights shapes;
+  s = bind_weight_shapes(cfg, &shapes, &e);
+  if (s != Status::ok) return fail(err, s, e);
+  Impl im;
+  init_impl(im, cfg, shapes, opt);
   if (opt.threads > 0) kernels::set_threads(opt.threads);
   size_t persistent = 0;
   *bytes = plan_bytes(im, &persistent);
@@ -164,10 +194,7 @@ Status Stream::create(const Model& model, const StreamOptions& opt, std::string*
   if (s != Status::ok) return s;
   std::unique_ptr<Impl> im(new (std::nothrow) Impl());
   if (!im) return fail(err, Status::out_of_memory, "out of memory");
-  im->model = &model;
-  im->opt = opt;
-  im->gh = opt.height / model.config().patch_size;
-  im->gw = opt.width / model.config().patch_size;
+  init_impl(*im, model.config(), model.weights(), opt);
   if (opt.threads > 0) kernels::set_threads(opt.threads);
   im->bytes = plan_bytes(*im, &im->persistent_mark);
   if (opt.arena) {

@@ -2,18 +2,23 @@
 // shortened to "head." (see gguf_name_from_torch).
 #include "weights.h"
 
+#include <functional>
+#include <map>
+
 #include "gguf.h"
 
 namespace mut3r {
 namespace {
 
+using TensorLookup = std::function<const GgufTensor*(const std::string& name)>;
+
 struct Binder {
-  const GgufFile& f;
+  const TensorLookup& find;
   std::string err;
   size_t bytes = 0;
 
   const GgufTensor* get(const std::string& name) {
-    const GgufTensor* t = f.tensor(name);
+    const GgufTensor* t = find(name);
     if (!t && err.empty()) err = "missing tensor " + name;
     if (t) bytes += t->nbytes;
     return t;
@@ -65,7 +70,7 @@ struct Binder {
     ConvW c;
     c.w = matrix(p + ".weight");
     c.b = has_bias ? f32(p + ".bias") : nullptr;
-    const GgufTensor* t = f.tensor(p + ".weight");
+    const GgufTensor* t = find(p + ".weight");
     if (t && t->shape.size() == 4) {
       c.c_out = int(t->shape[0]);
       c.c_in = int(t->shape[1]);
@@ -77,7 +82,7 @@ struct Binder {
     ConvTW c;
     c.w = f32(p + ".weight");
     c.b = f32(p + ".bias");
-    const GgufTensor* t = f.tensor(p + ".weight");
+    const GgufTensor* t = find(p + ".weight");
     if (t && t->shape.size() == 4) {
       c.c_in = int(t->shape[0]);
       c.c_out = int(t->shape[1]);
@@ -109,10 +114,9 @@ struct Binder {
   }
 };
 
-}  // namespace
-
-Status bind_weights(const GgufFile& f, const ModelConfig& cfg, ModelWeights* w, std::string* err) {
-  Binder b{f, {}, 0};
+Status bind_from(const TensorLookup& find, const ModelConfig& cfg, ModelWeights* w,
+                 std::string* err) {
+  Binder b{find, {}, 0};
   *w = ModelWeights();
   w->patch_embed = b.linear("patch_embed.proj");
   for (int l = 0; l < cfg.enc_depth; l++) {
@@ -167,6 +171,26 @@ Status bind_weights(const GgufFile& f, const ModelConfig& cfg, ModelWeights* w, 
     return Status::model_mismatch;
   }
   return Status::ok;
+}
+
+}  // namespace
+
+Status bind_weights(const GgufFile& f, const ModelConfig& cfg, ModelWeights* w, std::string* err) {
+  return bind_from([&f](const std::string& name) { return f.tensor(name); }, cfg, w, err);
+}
+
+Status bind_weight_shapes(const ModelConfig& cfg, ModelWeights* w, std::string* err) {
+  std::map<std::string, GgufTensor> shapes;
+  for (const TensorSpec& spec : expected_tensors(cfg)) {
+    GgufTensor& t = shapes[spec.name];
+    t.name = spec.name;
+    t.shape = spec.shape;
+  }
+  const TensorLookup find = [&shapes](const std::string& name) -> const GgufTensor* {
+    auto it = shapes.find(name);
+    return it == shapes.end() ? nullptr : &it->second;
+  };
+  return bind_from(find, cfg, w, err);
 }
 
 }  // namespace mut3r

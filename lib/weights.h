@@ -107,5 +107,8 @@ struct ModelWeights {
 };
 
 Status bind_weights(const GgufFile& f, const ModelConfig& cfg, ModelWeights* w, std::string* err);
+// Shapes only, from expected_tensors(cfg): every data pointer null, bytes 0. Enough to plan a
+// stream's arena (plan mode reads shapes, never weights).
+Status bind_weight_shapes(const ModelConfig& cfg, ModelWeights* w, std::string* err);
 
 }  // namespace mut3r

@@ -160,3 +160,37 @@ TEST_CASE("shapes: the arena grows with the input, not with the sequence") {
   CHECK(big > small);
   CHECK(big < 8 * small);  // 4x the pixels: roughly linear, never the N^2 attention matrix
 }
+
+TEST_CASE("shapes: the arena planned from the config alone equals the loaded model's") {
+  for (const char* name : {"tiny-dpt", "tiny-linear"}) {
+    CAPTURE(name);
+    mut3r::Model& m = load(name);
+    for (auto wh : {std::pair<int, int>{80, 48}, {48, 96}, {112, 16}}) {
+      for (int gated = 0; gated < 2; gated++) {
+        CAPTURE(wh.first); CAPTURE(wh.second); CAPTURE(gated);
+        mut3r::StreamOptions opt;
+        opt.width = wh.first;
+        opt.height = wh.second;
+        opt.gate.enabled = gated != 0;
+        size_t with_weights = 0, from_config = 0;
+        std::string err;
+        REQUIRE_MESSAGE(mut3r::Stream::plan_arena_bytes(m, opt, &with_weights, &err) == mut3r::Status::ok, err);
+        REQUIRE_MESSAGE(mut3r::Stream::plan_arena_bytes(m.config(), opt, &from_config, &err) == mut3r::Status::ok,
+                        err);
+        CHECK(with_weights > 0);
+        CHECK(from_config == with_weights);
+      }
+    }
+  }
+  // A config that is not a model, and sizes the model cannot take, are refused.
+  mut3r::StreamOptions opt;
+  opt.width = 80;
+  opt.height = 48;
+  size_t bytes = 0;
+  std::string err;
+  CHECK(mut3r::Stream::plan_arena_bytes(mut3r::ModelConfig(), opt, &bytes, &err) == mut3r::Status::invalid_argument);
+  CHECK(err.find("config") != std::string::npos);
+  opt.width = 81;
+  CHECK(mut3r::Stream::plan_arena_bytes(load("tiny-dpt").config(), opt, &bytes, &err) ==
+        mut3r::Status::invalid_argument);
+}

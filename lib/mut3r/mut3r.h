@@ -126,6 +126,10 @@ class Stream {
   // Arena bytes a stream with these options needs (no allocation beyond planning).
   static Status plan_arena_bytes(const Model& model, const StreamOptions& opt, size_t* bytes,
                                  std::string* err = nullptr);
+  // The same from the architecture alone, no weights needed (e.g. released_model_config()):
+  // the arena depends on the shapes only, never on the weight values or their types.
+  static Status plan_arena_bytes(const ModelConfig& cfg, const StreamOptions& opt, size_t* bytes,
+                                 std::string* err = nullptr);
 
   Status create(const Model& model, const StreamOptions& opt, std::string* err = nullptr);
   // image: normalised [3, H, W] float in [-1, 1] (see preprocess_image()).

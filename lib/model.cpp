@@ -409,9 +409,8 @@ void linear_head_forward(Ctx& c, const float* tokens, const MlpW& W, float* raw_
 
 // --- DPT ---
 
-void conv(Ctx& c, const float* in, int h, int w, const ConvW& W, int stride, float* out,
-          bool relu_in = false, const float* residual = nullptr, bool relu_out = false) {
-  if (c.plan()) return;
+// Arguments of a stride-s convolution over a whole [c_in, h, w] map.
+k::Conv2dArgs conv_args(const float* in, int h, int w, const ConvW& W, int stride, float* out) {
   k::Conv2dArgs a;
   a.in = in; a.c_in = W.c_in; a.h_in = h; a.w_in = w;
   a.weight = W.w; a.bias = W.b;
@@ -419,6 +418,13 @@ void conv(Ctx& c, const float* in, int h, int w, const ConvW& W, int stride, flo
   a.out = out; a.c_out = W.c_out;
   a.h_out = (h + 2 * a.pad - W.k) / stride + 1;
   a.w_out = (w + 2 * a.pad - W.k) / stride + 1;
+  return a;
+}
+
+void conv(Ctx& c, const float* in, int h, int w, const ConvW& W, int stride, float* out,
+          bool relu_in = false, const float* residual = nullptr, bool relu_out = false) {
+  if (c.plan()) return;
+  k::Conv2dArgs a = conv_args(in, h, w, W, stride, out);
   a.relu_input = relu_in;
   a.relu_output = relu_out;
   a.residual = residual;
@@ -440,22 +446,27 @@ void rcu_forward(Ctx& c, const float* x, int h, int w, const RcuW& W, float* out
   conv(c, t, h, w, W.conv2, 1, out, /*relu_in=*/true, /*residual=*/x);
 }
 
+// A fusion block up to its upsampling: out = RCU2(a + RCU1(b)), or RCU2(a) without b. [F, h, w].
+void fuse_rcu_forward(Ctx& c, const float* a, const float* b, int h, int w, const FuseW& W,
+                      float* out) {
+  ArenaScope scope(c.arena);
+  if (!b) return rcu_forward(c, a, h, w, W.rcu2, out);
+  const size_t n = size_t(W.out_conv.c_in) * h * w;
+  float* sum = c.alloc(n);
+  rcu_forward(c, b, h, w, W.rcu1, sum);
+  if (!c.plan())
+    for (size_t i = 0; i < n; i++) sum[i] = a[i] + sum[i];
+  rcu_forward(c, sum, h, w, W.rcu2, out);
+}
+
 // Fusion: a (+ RCU1(b)) -> RCU2 -> bilinear x2 (align_corners) -> 1x1 out_conv. out [F, 2h, 2w].
 void fuse_forward(Ctx& c, const float* a, const float* b, int h, int w, const FuseW& W, float* out) {
   ArenaScope scope(c.arena);
   const int F = W.out_conv.c_in;
   const size_t n = size_t(F) * h * w;
-  float* sum = c.alloc(n);
   float* t = c.alloc(n);
   float* up = c.alloc(n * 4);
-  if (b) {
-    rcu_forward(c, b, h, w, W.rcu1, t);
-    if (!c.plan())
-      for (size_t i = 0; i < n; i++) sum[i] = a[i] + t[i];
-  } else {
-    copy(c, sum, a, n);
-  }
-  rcu_forward(c, sum, h, w, W.rcu2, t);
+  fuse_rcu_forward(c, a, b, h, w, W, t);
   if (!c.plan()) k::upsample2x_bilinear_ac(t, F, h, w, up);
   conv(c, up, 2 * h, 2 * w, W.out_conv, 1, out);
 }
@@ -467,62 +478,221 @@ void crop_chw(Ctx& c, const float* in, int C, int h, int w, int h2, int w2, floa
       std::memcpy(out + (size_t(ch) * h2 + y) * w2, in + (size_t(ch) * h + y) * w, w2 * sizeof(float));
 }
 
+// Rows [lo, hi) of a [C, rows, w] map, held at the front of a buffer of `cap` rows per channel
+// (channel ch at data + ch * cap * w). The full-resolution end of the DPT head slides such
+// windows down the image instead of holding its maps whole.
+struct RowWindow {
+  float* data = nullptr;
+  int C = 0, w = 0, cap = 0;
+  int lo = 0, hi = 0;
+  int64_t plane() const { return int64_t(cap) * w; }
+  float* row(int y) const { return data + int64_t(y - lo) * w; }  // map row y of channel 0
+};
+
+RowWindow alloc_window(Ctx& c, int C, int w, int cap) {
+  RowWindow r;
+  r.data = c.alloc(size_t(C) * cap * w);
+  r.C = C;
+  r.w = w;
+  r.cap = cap;
+  return r;
+}
+
+// A whole [C, h, w] map, or the rows [lo, hi) held densely at data, as a window.
+RowWindow window_of(const float* data, int C, int w, int lo, int hi) {
+  RowWindow r;
+  r.data = const_cast<float*>(data);  // only read
+  r.C = C;
+  r.w = w;
+  r.cap = hi - lo;
+  r.lo = lo;
+  r.hi = hi;
+  return r;
+}
+
+// Forgets the rows above `lo`, moving the rest to the front of each channel.
+void window_drop_above(Ctx& c, RowWindow* win, int lo) {
+  if (lo >= win->hi) {
+    win->lo = win->hi = lo;
+    return;
+  }
+  if (lo > win->lo && !c.plan()) {
+    const size_t keep = size_t(win->hi - lo) * win->w;
+    for (int ch = 0; ch < win->C; ch++) {
+      float* p = win->data + ch * win->plane();
+      std::memmove(p, p + int64_t(lo - win->lo) * win->w, keep * sizeof(float));
+    }
+  }
+  win->lo = lo;
+}
+
+// Output rows [y0, y1) of a stride-1 convolution of the map `in` holds rows of, to `out`
+// (channel stride out_plane).
+void conv_rows(Ctx& c, const ConvW& W, const RowWindow& in, int y0, int y1, float* out,
+               int64_t out_plane, bool relu_out = false) {
+  if (c.plan() || y1 <= y0) return;
+  k::Conv2dArgs a = conv_args(in.data, in.hi - in.lo, in.w, W, 1, out);
+  a.in_row0 = in.lo;
+  a.in_plane = in.plane();
+  a.h_out = y1 - y0;
+  a.out_row0 = y0;
+  a.out_plane = out_plane;
+  a.relu_output = relu_out;
+  k::conv2d(a);
+}
+
+// Output rows [y0, y1) of the x2 upsampling (align_corners) of an h-row map `in` holds rows
+// of, to `out` (channel stride out_plane).
+void upsample_rows(Ctx& c, const RowWindow& in, int h, int y0, int y1, float* out,
+                   int64_t out_plane) {
+  if (c.plan() || y1 <= y0) return;
+  k::Upsample2xArgs a;
+  a.in = in.data; a.C = in.C; a.h = h; a.w = in.w;
+  a.in_row0 = in.lo; a.in_plane = in.plane();
+  a.out = out; a.out_row0 = y0; a.out_row1 = y1; a.out_plane = out_plane;
+  k::upsample2x_bilinear_ac(a);
+}
+
+// The rows of each map that one band of output rows [out0, out1) needs, clipped to the maps.
+// Every range only moves down from one band to the next.
+struct TailRows {
+  int out0, out1;  // head2 and head4 output rows (full resolution)
+  int up0, up1;    // rows of the x2 upsampled head0 output that head2 reads
+  int z0, z1;      // head0 output rows (half resolution) the upsampling reads
+  int p0, p1;      // refinenet1 output rows (half resolution) head0 reads
+};
+
+TailRows tail_rows(const DptW& W, int H, int band, int out0) {
+  const int H2 = H / 2;
+  TailRows r;
+  r.out0 = out0;
+  r.out1 = std::min(H, out0 + band);
+  r.up0 = std::max(0, r.out0 - W.head2.k / 2);
+  r.up1 = std::min(H, r.out1 + W.head2.k / 2);
+  k::upsample2x_ac_input_rows(H2, r.up0, r.up1, &r.z0, &r.z1);
+  r.p0 = std::max(0, r.z0 - W.head0.k / 2);
+  r.p1 = std::min(H2, r.z1 + W.head0.k / 2);
+  return r;
+}
+
+// Full-resolution output rows per band of the DPT head's end. A band's buffers take about
+// 416 floats per pixel row at the released widths (28 MiB at 512 wide, 32 rows), less than the
+// refinement levels held just before, so at 512x384 and 512x288 the bands cost no arena; taller
+// bands would only mean fewer kernel calls.
+constexpr int kDptBandRows = 32;
+
+}  // namespace
+
+void dpt_tail_forward(Ctx& c, const DptW& W, const float* t, int h, int w, int band, float* out) {
+  ArenaScope scope(c.arena);
+  band = std::max(1, std::min(band, 4 * h));
+  const FuseW& fuse = W.refine[0];
+  const int F = fuse.out_conv.c_in, F2 = W.head0.c_out, L = W.head2.c_out;
+  const int H2 = 2 * h, W2 = 2 * w, H = 4 * h, Wd = 4 * w;
+  // Window sizes: the most rows any band holds, and the most refinenet1 rows a band adds.
+  int cap_p = 0, cap_new_p = 0, cap_z = 0, cap_up = 0, p_done = 0;
+  for (int r0 = 0; r0 < H; r0 += band) {
+    const TailRows r = tail_rows(W, H, band, r0);
+    cap_p = std::max(cap_p, r.p1 - r.p0);
+    cap_new_p = std::max(cap_new_p, r.p1 - std::max(p_done, r.p0));
+    cap_z = std::max(cap_z, r.z1 - r.z0);
+    cap_up = std::max(cap_up, r.up1 - r.up0);
+    p_done = r.p1;
+  }
+  RowWindow p = alloc_window(c, F, W2, cap_p);       // refinenet1 output [F, H/2, W/2]
+  float* p_in = c.alloc(size_t(F) * cap_new_p * W2);  // its out_conv's input: t upsampled
+  RowWindow z = alloc_window(c, F2, W2, cap_z);      // head0 output [F/2, H/2, W/2]
+  RowWindow zu = alloc_window(c, F2, Wd, cap_up);    // its x2 upsampling [F/2, H, W]
+  float* z2 = c.alloc(size_t(L) * band * Wd);        // head2 output of one band
+  if (c.plan()) return;
+  const RowWindow t_all = window_of(t, F, w, 0, h);
+  for (int r0 = 0; r0 < H; r0 += band) {
+    const TailRows r = tail_rows(W, H, band, r0);
+    // refinenet1's x2 upsampling and 1x1 out_conv, for the rows the window lacks.
+    window_drop_above(c, &p, r.p0);
+    if (r.p1 > p.hi) {
+      const int n = r.p1 - p.hi;
+      upsample_rows(c, t_all, h, p.hi, r.p1, p_in, int64_t(n) * W2);
+      conv_rows(c, fuse.out_conv, window_of(p_in, F, W2, p.hi, r.p1), p.hi, r.p1, p.row(p.hi),
+                p.plane());
+      p.hi = r.p1;
+    }
+    // head0: 3x3 conv.
+    window_drop_above(c, &z, r.z0);
+    if (r.z1 > z.hi) {
+      conv_rows(c, W.head0, p, z.hi, r.z1, z.row(z.hi), z.plane());
+      z.hi = r.z1;
+    }
+    // x2 upsampling to full resolution.
+    window_drop_above(c, &zu, r.up0);
+    if (r.up1 > zu.hi) {
+      upsample_rows(c, z, H2, zu.hi, r.up1, zu.row(zu.hi), zu.plane());
+      zu.hi = r.up1;
+    }
+    // head2: 3x3 conv + ReLU, head4: 1x1 conv, straight into the band's rows of out.
+    const int rows = r.out1 - r.out0;
+    conv_rows(c, W.head2, zu, r.out0, r.out1, z2, int64_t(rows) * Wd, /*relu_out=*/true);
+    conv_rows(c, W.head4, window_of(z2, L, Wd, r.out0, r.out1), r.out0, r.out1,
+              out + int64_t(r.out0) * Wd, int64_t(H) * Wd);
+  }
+}
+
+namespace {
+
 // One DPT adapter: inputs L0 [N, Ce], L1/L2 [N, Cd] (stride ld12), L3 [N, Cd]; out [C_out, H, W].
 void dpt_forward(Ctx& c, const DptW& W, const float* L0, const float* L1, const float* L2,
                  int64_t ld12, const float* L3, float* out) {
   ArenaScope scope(c.arena);
   const int h = c.gh, w = c.gw, Cd = c.cfg.dec_dim, Ce = c.cfg.enc_dim;
   const int F = W.layer_rn[0].c_out;
-  const int h2 = (h + 1) / 2, w2 = (w + 1) / 2;
-  float* R[4];
-  int rh[4] = {4 * h, 2 * h, h, h2}, rw[4] = {4 * w, 2 * w, w, w2};
-  for (int i = 0; i < 4; i++) R[i] = c.alloc(size_t(F) * rh[i] * rw[i]);
+  // refinenet1 before its upsampling, [F, 4h, 4w]: all the full-resolution end needs.
+  float* t1 = c.alloc(size_t(F) * 16 * h * w);
   {
-    // act_postprocess then layer_rn, one level at a time.
-    ArenaScope s2(c.arena);
-    float* tok = c.alloc(size_t(std::max(Ce, Cd)) * c.N);
-    const int d0 = W.post0_conv.c_out, d1 = W.post1_conv.c_out, d2 = W.post2_conv.c_out,
-              d3 = W.post3_conv.c_out;
-    float* t0 = c.alloc(size_t(std::max({d0, d1, d2, d3})) * c.N);
-    float* a = c.alloc(size_t(std::max({d0 * 16, d1 * 4, d2, d3})) * c.N);
-    // level 0: 1x1, ConvT x4
-    tokens_to_chw(c, L0, Ce, Ce, tok);
-    conv(c, tok, h, w, W.post0_conv, 1, t0);
-    if (!c.plan()) k::conv_transpose_k_eq_s(t0, d0, h, w, W.post0_up.w, W.post0_up.b, d0, W.post0_up.k, a);
-    conv(c, a, 4 * h, 4 * w, W.layer_rn[0], 1, R[0]);
-    // level 1: 1x1, ConvT x2
-    tokens_to_chw(c, L1, ld12, Cd, tok);
-    conv(c, tok, h, w, W.post1_conv, 1, t0);
-    if (!c.plan()) k::conv_transpose_k_eq_s(t0, d1, h, w, W.post1_up.w, W.post1_up.b, d1, W.post1_up.k, a);
-    conv(c, a, 2 * h, 2 * w, W.layer_rn[1], 1, R[1]);
-    // level 2: 1x1
-    tokens_to_chw(c, L2, ld12, Cd, tok);
-    conv(c, tok, h, w, W.post2_conv, 1, a);
-    conv(c, a, h, w, W.layer_rn[2], 1, R[2]);
-    // level 3: 1x1, 3x3 stride 2
-    tokens_to_chw(c, L3, Cd, Cd, tok);
-    conv(c, tok, h, w, W.post3_conv, 1, t0);
-    conv(c, t0, h, w, W.post3_down, 2, a);
-    conv(c, a, h2, w2, W.layer_rn[3], 1, R[3]);
+    ArenaScope levels(c.arena);
+    const int h2 = (h + 1) / 2, w2 = (w + 1) / 2;
+    float* R[4];
+    int rh[4] = {4 * h, 2 * h, h, h2}, rw[4] = {4 * w, 2 * w, w, w2};
+    for (int i = 0; i < 4; i++) R[i] = c.alloc(size_t(F) * rh[i] * rw[i]);
+    {
+      // act_postprocess then layer_rn, one level at a time.
+      ArenaScope s2(c.arena);
+      float* tok = c.alloc(size_t(std::max(Ce, Cd)) * c.N);
+      const int d0 = W.post0_conv.c_out, d1 = W.post1_conv.c_out, d2 = W.post2_conv.c_out,
+                d3 = W.post3_conv.c_out;
+      float* t0 = c.alloc(size_t(std::max({d0, d1, d2, d3})) * c.N);
+      float* a = c.alloc(size_t(std::max({d0 * 16, d1 * 4, d2, d3})) * c.N);
+      // level 0: 1x1, ConvT x4
+      tokens_to_chw(c, L0, Ce, Ce, tok);
+      conv(c, tok, h, w, W.post0_conv, 1, t0);
+      if (!c.plan()) k::conv_transpose_k_eq_s(t0, d0, h, w, W.post0_up.w, W.post0_up.b, d0, W.post0_up.k, a);
+      conv(c, a, 4 * h, 4 * w, W.layer_rn[0], 1, R[0]);
+      // level 1: 1x1, ConvT x2
+      tokens_to_chw(c, L1, ld12, Cd, tok);
+      conv(c, tok, h, w, W.post1_conv, 1, t0);
+      if (!c.plan()) k::conv_transpose_k_eq_s(t0, d1, h, w, W.post1_up.w, W.post1_up.b, d1, W.post1_up.k, a);
+      conv(c, a, 2 * h, 2 * w, W.layer_rn[1], 1, R[1]);
+      // level 2: 1x1
+      tokens_to_chw(c, L2, ld12, Cd, tok);
+      conv(c, tok, h, w, W.post2_conv, 1, a);
+      conv(c, a, h, w, W.layer_rn[2], 1, R[2]);
+      // level 3: 1x1, 3x3 stride 2
+      tokens_to_chw(c, L3, Cd, Cd, tok);
+      conv(c, tok, h, w, W.post3_conv, 1, t0);
+      conv(c, t0, h, w, W.post3_down, 2, a);
+      conv(c, a, h2, w2, W.layer_rn[3], 1, R[3]);
+    }
+    float* p4full = c.alloc(size_t(F) * 4 * h2 * w2);
+    float* p4 = c.alloc(size_t(F) * h * w);
+    fuse_forward(c, R[3], nullptr, h2, w2, W.refine[3], p4full);
+    crop_chw(c, p4full, F, 2 * h2, 2 * w2, h, w, p4);  // refinenet4 output cropped to level 2
+    float* p3 = c.alloc(size_t(F) * 4 * h * w);
+    fuse_forward(c, p4, R[2], h, w, W.refine[2], p3);
+    float* p2 = c.alloc(size_t(F) * 16 * h * w);
+    fuse_forward(c, p3, R[1], 2 * h, 2 * w, W.refine[1], p2);
+    fuse_rcu_forward(c, p2, R[0], 4 * h, 4 * w, W.refine[0], t1);
   }
-  float* p4full = c.alloc(size_t(F) * 4 * h2 * w2);
-  float* p4 = c.alloc(size_t(F) * h * w);
-  fuse_forward(c, R[3], nullptr, h2, w2, W.refine[3], p4full);
-  crop_chw(c, p4full, F, 2 * h2, 2 * w2, h, w, p4);  // refinenet4 output cropped to level 2
-  float* p3 = c.alloc(size_t(F) * 4 * h * w);
-  fuse_forward(c, p4, R[2], h, w, W.refine[2], p3);
-  float* p2 = c.alloc(size_t(F) * 16 * h * w);
-  fuse_forward(c, p3, R[1], 2 * h, 2 * w, W.refine[1], p2);
-  float* p1 = c.alloc(size_t(F) * 64 * h * w);
-  fuse_forward(c, p2, R[0], 4 * h, 4 * w, W.refine[0], p1);
-  const int F2 = W.head0.c_out, L = W.head2.c_out;
-  float* z = c.alloc(size_t(F2) * 64 * h * w);
-  float* zu = c.alloc(size_t(F2) * c.H * c.W);
-  float* z2 = c.alloc(size_t(L) * c.H * c.W);
-  conv(c, p1, 8 * h, 8 * w, W.head0, 1, z);
-  if (!c.plan()) k::upsample2x_bilinear_ac(z, F2, 8 * h, 8 * w, zu);
-  conv(c, zu, c.H, c.W, W.head2, 1, z2, false, nullptr, /*relu_out=*/true);
-  conv(c, z2, c.H, c.W, W.head4, 1, out);
+  // refinenet1's upsampling and out_conv, head0, upsampling, head2, head4: by row bands.
+  dpt_tail_forward(c, W, t1, 4 * h, 4 * w, kDptBandRows, out);
 }
 
 // ---------------------------------------------------------------------------------------------

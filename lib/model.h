@@ -79,4 +79,11 @@ void stream_state_reset(Ctx& c, StreamState* s);
 // Runs frame `t` on a normalised [3, H, W] image and updates the state.
 void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t);
 
+// The DPT head's full-resolution end, from refinenet1's RCU output t [F, h, w]: its x2
+// upsampling and 1x1 out_conv, head0 (3x3), x2 upsampling, head2 (3x3, ReLU) and head4 (1x1),
+// into out [C_out, 4h, 4w], computed `band` output rows at a time with the halo rows each step
+// reads. Any band height gives the same values bit for bit; band >= 4h is the whole-map
+// computation. (Part of frame_forward; declared here for the tests.)
+void dpt_tail_forward(Ctx& c, const DptW& W, const float* t, int h, int w, int band, float* out);
+
 }  // namespace mut3r

@@ -5,11 +5,17 @@
 #include <doctest/doctest.h>
 
 #include <cmath>
+#include <cstring>
+#include <random>
 #include <string>
 #include <vector>
 
+#include "arena.h"
+#include "kernels.h"
+#include "model.h"
 #include "mut3r/mut3r.h"
 #include "test_util.h"
+#include "weights.h"
 
 namespace {
 
@@ -193,4 +199,91 @@ TEST_CASE("shapes: the arena planned from the config alone equals the loaded mod
   opt.width = 81;
   CHECK(mut3r::Stream::plan_arena_bytes(load("tiny-dpt").config(), opt, &bytes, &err) ==
         mut3r::Status::invalid_argument);
+}
+
+namespace {
+
+// The DPT head's end (refinenet1's upsampling and out_conv, head0, upsampling, head2, head4)
+// over whole maps, one kernel call per step: what dpt_tail_forward computes by bands.
+std::vector<float> dpt_tail_whole_maps(const mut3r::DptW& W, const std::vector<float>& t, int h,
+                                       int w) {
+  namespace k = mut3r::kernels;
+  auto conv = [](const mut3r::ConvW& cw, const float* in, int hh, int ww, float* out, bool relu) {
+    k::Conv2dArgs a;
+    a.in = in; a.c_in = cw.c_in; a.h_in = hh; a.w_in = ww;
+    a.weight = cw.w; a.bias = cw.b; a.k = cw.k; a.stride = 1; a.pad = cw.k / 2;
+    a.out = out; a.c_out = cw.c_out; a.h_out = hh; a.w_out = ww;
+    a.relu_output = relu;
+    k::conv2d(a);
+  };
+  const int F = W.refine[0].out_conv.c_in, F2 = W.head0.c_out, L = W.head2.c_out;
+  std::vector<float> up(size_t(F) * 4 * h * w), p1(up.size()), z(size_t(F2) * 4 * h * w),
+      zu(size_t(F2) * 16 * h * w), z2(size_t(L) * 16 * h * w), out(size_t(W.head4.c_out) * 16 * h * w);
+  k::upsample2x_bilinear_ac(t.data(), F, h, w, up.data());
+  conv(W.refine[0].out_conv, up.data(), 2 * h, 2 * w, p1.data(), false);
+  conv(W.head0, p1.data(), 2 * h, 2 * w, z.data(), false);
+  k::upsample2x_bilinear_ac(z.data(), F2, 2 * h, 2 * w, zu.data());
+  conv(W.head2, zu.data(), 4 * h, 4 * w, z2.data(), true);
+  conv(W.head4, z2.data(), 4 * h, 4 * w, out.data(), false);
+  return out;
+}
+
+std::vector<float> dpt_tail_by_bands(const mut3r::Model& m, const mut3r::DptW& W,
+                                     const std::vector<float>& t, int h, int w, int band) {
+  mut3r::Arena arena;
+  mut3r::Ctx c{arena, m.config(), m.weights(), mut3r::GateParams()};
+  arena.begin_plan();
+  mut3r::dpt_tail_forward(c, W, nullptr, h, w, band, nullptr);
+  std::vector<float> buf(arena.peak() / sizeof(float) + 16);
+  void* base = reinterpret_cast<void*>((reinterpret_cast<uintptr_t>(buf.data()) + 63) / 64 * 64);
+  arena.begin_run(base, arena.peak());
+  std::vector<float> out(size_t(W.head4.c_out) * 16 * h * w, NAN);
+  mut3r::dpt_tail_forward(c, W, t.data(), h, w, band, out.data());
+  REQUIRE(!arena.overflowed());
+  return out;
+}
+
+bool same_bits(const std::vector<float>& a, const std::vector<float>& b) {
+  return a.size() == b.size() && std::memcmp(a.data(), b.data(), sizeof(float) * a.size()) == 0;
+}
+
+}  // namespace
+
+TEST_CASE("shapes: the DPT head's end by row bands equals the whole-map computation bit for bit") {
+  mut3r::Model& m = load("tiny-dpt");
+  const mut3r::ModelWeights& mw = m.weights();
+  for (const mut3r::DptW* W : {&mw.dpt_self, &mw.dpt_cross, &mw.dpt_rgb}) {
+    // h, w: refinenet1's grid, a quarter of the output (odd, even, one row).
+    for (auto hw : {std::pair<int, int>{3, 5}, {7, 3}, {5, 9}, {1, 4}, {6, 2}}) {
+      const int h = hw.first, w = hw.second;
+      CAPTURE(h); CAPTURE(w);
+      std::mt19937 rng(uint32_t(h * 31 + w));
+      std::normal_distribution<float> nd(0.0f, 1.0f);
+      std::vector<float> t(size_t(W->refine[0].out_conv.c_in) * h * w);
+      for (float& v : t) v = nd(rng);
+      const std::vector<float> whole = dpt_tail_whole_maps(*W, t, h, w);
+      CHECK(same_bits(dpt_tail_by_bands(m, *W, t, h, w, 4 * h), whole));
+      for (int band : {1, 2, 3, 5, 7, 16}) {
+        CAPTURE(band);
+        CHECK(same_bits(dpt_tail_by_bands(m, *W, t, h, w, band), whole));
+      }
+    }
+  }
+}
+
+TEST_CASE("shapes: the released 512 DPT architecture at 512x384 plans at most 128 MiB of arena") {
+  const mut3r::ModelConfig cfg = mut3r::released_model_config(mut3r::HeadType::dpt);
+  for (int gated = 0; gated < 2; gated++) {
+    CAPTURE(gated);
+    mut3r::StreamOptions opt;
+    opt.width = 512;
+    opt.height = 384;
+    opt.gate.enabled = gated != 0;
+    size_t bytes = 0;
+    std::string err;
+    REQUIRE_MESSAGE(mut3r::Stream::plan_arena_bytes(cfg, opt, &bytes, &err) == mut3r::Status::ok, err);
+    // The outputs alone: 11 floats per pixel; the whole-map DPT end took about 330 MiB.
+    CHECK(bytes > size_t(512) * 384 * 11 * sizeof(float));
+    CHECK(bytes <= size_t(128) << 20);
+  }
 }

@@ -31,6 +31,11 @@ static_assert(MUT3R_HEAD_LINEAR == int(mut3r::HeadType::linear), "head values");
 static_assert(MUT3R_HEAD_DPT == int(mut3r::HeadType::dpt), "head values");
 static_assert(MUT3R_GATE_TWO_PASS == int(mut3r::GateMode::two_pass), "gate values");
 static_assert(MUT3R_GATE_STREAMING == int(mut3r::GateMode::streaming), "gate values");
+static_assert(MUT3R_OUTPUT_SELF == mut3r::output_self, "output values");
+static_assert(MUT3R_OUTPUT_WORLD == mut3r::output_world, "output values");
+static_assert(MUT3R_OUTPUT_RGB == mut3r::output_rgb, "output values");
+static_assert(MUT3R_OUTPUT_MOTION == mut3r::output_motion, "output values");
+static_assert(MUT3R_OUTPUT_ALL == mut3r::output_all, "output values");
 
 // Message of the last failed call on this thread. Fixed-size so that recording an error
 // never allocates (and so never fails, even when the failure was an allocation).
@@ -89,6 +94,7 @@ mut3r::StreamOptions to_options(const mut3r_stream_options& o) {
   opt.width = o.width;
   opt.height = o.height;
   opt.threads = o.threads;
+  opt.outputs = o.outputs;
   opt.arena = o.arena;
   opt.arena_size = o.arena_size;
   opt.gate.enabled = o.gate != 0;
@@ -116,6 +122,8 @@ int check_options(const mut3r_stream_options* opt) {
     return MUT3R_INVALID_ARGUMENT;
   }
   if (opt->threads < 0) return invalid("stream options: negative thread count");
+  if (opt->outputs & ~MUT3R_OUTPUT_ALL)
+    return invalid("stream options: outputs has bits that are no MUT3R_OUTPUT_* value");
   if (!opt->arena && opt->arena_size != 0)
     return invalid("stream options: arena_size given without an arena");
   if (opt->gate && opt->gate_mode != MUT3R_GATE_TWO_PASS && opt->gate_mode != MUT3R_GATE_STREAMING)
@@ -226,6 +234,7 @@ void mut3r_stream_options_init(mut3r_stream_options* opt) {
   opt->width = 0;
   opt->height = 0;
   opt->threads = 0;
+  opt->outputs = MUT3R_OUTPUT_ALL;
   opt->arena = nullptr;
   opt->arena_size = 0;
   const mut3r::GateOptions g;  // the engine's defaults

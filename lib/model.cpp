@@ -733,35 +733,59 @@ void pose_head_forward(Ctx& c, const float* ptok, StreamState* s) {
   if (!c.plan()) pose_postprocess(r, s->pose, s->c2w);
 }
 
+// The dense maps asked for (the others are not computed).
+unsigned map_outputs(const Ctx& c) {
+  return c.outputs & (output_self | output_world | output_rgb);
+}
+
+// The pose, then the dense heads of the maps asked for (StreamOptions::outputs).
 void heads_forward(Ctx& c, StreamState* s, const float* enc_out, const DecoderOut& d) {
   ArenaScope scope(c.arena);
   const int Cd = c.cfg.dec_dim, N = c.N;
   const float* ptok = d.f_out;
   const float* T = d.f_out + Cd;
   pose_head_forward(c, ptok, s);
-  float* Tx = c.alloc(size_t(N) * Cd);
-  final_transform_forward(c, *s, T, ptok, Tx);
+  const unsigned maps = map_outputs(c);
+  if (!maps) return;
+  // World-frame branch: its tokens are modulated by the pose token first.
+  float* Tx = nullptr;
+  if (maps & output_world) {
+    Tx = c.alloc(size_t(N) * Cd);
+    final_transform_forward(c, *s, T, ptok, Tx);
+  }
   const size_t HW = size_t(c.H) * c.W;
-  float* raw = c.alloc(4 * HW);
+  float* raw = c.alloc((maps == output_rgb ? 3 : 4) * HW);
   if (c.cfg.head_type == HeadType::linear) {
-    linear_head_forward(c, T, c.w.lin_self, raw);
-    postprocess_map(c, raw, MapKind::pts_conf, /*pos_z=*/true, s->pts_self, s->conf_self);
-    linear_head_forward(c, Tx, c.w.lin_cross, raw);
-    postprocess_map(c, raw, MapKind::pts_conf, false, s->pts_other, s->conf_other);
-    linear_head_forward(c, T, c.w.lin_rgb, raw);
-    postprocess_map(c, raw, MapKind::rgb, false, s->rgb, nullptr);
+    if (maps & output_self) {
+      linear_head_forward(c, T, c.w.lin_self, raw);
+      postprocess_map(c, raw, MapKind::pts_conf, /*pos_z=*/true, s->pts_self, s->conf_self);
+    }
+    if (maps & output_world) {
+      linear_head_forward(c, Tx, c.w.lin_cross, raw);
+      postprocess_map(c, raw, MapKind::pts_conf, false, s->pts_other, s->conf_other);
+    }
+    if (maps & output_rgb) {
+      linear_head_forward(c, T, c.w.lin_rgb, raw);
+      postprocess_map(c, raw, MapKind::rgb, false, s->rgb, nullptr);
+    }
   } else {
     const float* h1 = d.hook1 + Cd;
     const float* h2 = d.hook2 + Cd;
-    dpt_forward(c, c.w.dpt_self, enc_out, h1, h2, Cd, T, raw);
-    c.report("dpt_self_raw", 0, raw, 4 * HW);
-    postprocess_map(c, raw, MapKind::pts_conf, false, s->pts_self, s->conf_self);
-    dpt_forward(c, c.w.dpt_cross, enc_out, h1, h2, Cd, Tx, raw);
-    c.report("dpt_cross_raw", 0, raw, 4 * HW);
-    postprocess_map(c, raw, MapKind::pts_conf, false, s->pts_other, s->conf_other);
-    dpt_forward(c, c.w.dpt_rgb, enc_out, h1, h2, Cd, T, raw);
-    c.report("dpt_rgb_raw", 0, raw, 3 * HW);
-    postprocess_map(c, raw, MapKind::rgb, false, s->rgb, nullptr);
+    if (maps & output_self) {
+      dpt_forward(c, c.w.dpt_self, enc_out, h1, h2, Cd, T, raw);
+      c.report("dpt_self_raw", 0, raw, 4 * HW);
+      postprocess_map(c, raw, MapKind::pts_conf, false, s->pts_self, s->conf_self);
+    }
+    if (maps & output_world) {
+      dpt_forward(c, c.w.dpt_cross, enc_out, h1, h2, Cd, Tx, raw);
+      c.report("dpt_cross_raw", 0, raw, 4 * HW);
+      postprocess_map(c, raw, MapKind::pts_conf, false, s->pts_other, s->conf_other);
+    }
+    if (maps & output_rgb) {
+      dpt_forward(c, c.w.dpt_rgb, enc_out, h1, h2, Cd, T, raw);
+      c.report("dpt_rgb_raw", 0, raw, 3 * HW);
+      postprocess_map(c, raw, MapKind::rgb, false, s->rgb, nullptr);
+    }
   }
 }
 
@@ -795,12 +819,16 @@ void stream_state_init(Ctx& c, StreamState* s) {
   s->init_state = c.alloc(size_t(S) * Cd);
   s->img_pos = c.arena.alloc_i32(size_t(c.N + 1) * 2);
   s->state_pos = c.arena.alloc_i32(size_t(S) * 2);
-  s->pts_self = c.alloc(HW * 3);
-  s->conf_self = c.alloc(HW);
-  s->pts_other = c.alloc(HW * 3);
-  s->conf_other = c.alloc(HW);
-  s->rgb = c.alloc(HW * 3);
-  s->motion = c.alloc(size_t(c.N));
+  if (c.outputs & output_self) {
+    s->pts_self = c.alloc(HW * 3);
+    s->conf_self = c.alloc(HW);
+  }
+  if (c.outputs & output_world) {
+    s->pts_other = c.alloc(HW * 3);
+    s->conf_other = c.alloc(HW);
+  }
+  if (c.outputs & output_rgb) s->rgb = c.alloc(HW * 3);
+  if (c.outputs & output_motion) s->motion = c.alloc(size_t(c.N));
   s->g_next = c.alloc(size_t(c.N + 1));
   linear(c, c.w.register_tokens, S, cfg.enc_dim, c.w.decoder_embed_state, s->init_state, Cd);
   if (c.plan()) return;
@@ -822,7 +850,7 @@ void stream_state_reset(Ctx& c, StreamState* s) {
   const ModelConfig& cfg = c.cfg;
   std::memcpy(s->state, s->init_state, sizeof(float) * size_t(cfg.state_size) * cfg.dec_dim);
   std::memcpy(s->mem, c.w.mem_init, sizeof(float) * size_t(cfg.mem_size) * cfg.mem_dim);
-  std::memset(s->motion, 0, sizeof(float) * size_t(c.N));
+  if (s->motion) std::memset(s->motion, 0, sizeof(float) * size_t(c.N));
   std::memset(s->g_next, 0, sizeof(float) * size_t(c.N + 1));
   s->gated = false;
 }
@@ -863,9 +891,9 @@ void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
   DecoderOut d;
   d.f_out = c.alloc(size_t(N + 1) * Cd);
   d.s_out = c.alloc(size_t(S) * Cd);
-  const bool dpt = cfg.head_type == HeadType::dpt;
-  d.hook1 = dpt ? c.alloc(size_t(N + 1) * Cd) : nullptr;
-  d.hook2 = dpt ? c.alloc(size_t(N + 1) * Cd) : nullptr;
+  const bool dpt_maps = cfg.head_type == HeadType::dpt && map_outputs(c);  // need the hooks
+  d.hook1 = dpt_maps ? c.alloc(size_t(N + 1) * Cd) : nullptr;
+  d.hook2 = dpt_maps ? c.alloc(size_t(N + 1) * Cd) : nullptr;
   float* mem_new = c.alloc(size_t(cfg.mem_size) * cfg.mem_dim);
 
   StageTimer timer(c, &s->timing.encoder_ms);
@@ -928,7 +956,7 @@ void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
   if (streaming_probe) {
     motion_score(c, recv, s->g_next, "g_next");  // gates the next frame
   }
-  if (!c.plan()) {
+  if (s->motion && !c.plan()) {
     for (int k = 0; k < N; k++) s->motion[k] = s->gated ? gate.g[1 + k] : 0.0f;
   }
   if (d.hook1) c.report("head_in_1", 0, d.hook1 + Cd, size_t(N) * Cd);

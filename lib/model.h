@@ -29,7 +29,7 @@ struct StreamState {
   float* init_state = nullptr;  // [S, Cd]   decoder_embed_state(register_tokens), computed once
   int32_t* img_pos = nullptr;   // [1+N, 2]  (y, x); row 0 is the pose token at (-1, -1)
   int32_t* state_pos = nullptr; // [S, 2]
-  // Outputs of the last frame.
+  // Outputs of the last frame (null: not asked for, see StreamOptions::outputs).
   float* pts_self = nullptr;    // [H, W, 3]
   float* conf_self = nullptr;   // [H, W]
   float* pts_other = nullptr;   // [H, W, 3]
@@ -60,6 +60,7 @@ struct Ctx {
   const ModelConfig& cfg;
   const ModelWeights& w;
   GateParams gate;
+  unsigned outputs = output_all;  // OutputFlags: the maps this stream computes
   TapFn tap = nullptr;
   void* tap_user = nullptr;
   int H = 0, W = 0;        // pixels

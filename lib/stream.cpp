@@ -87,6 +87,7 @@ struct Stream::Impl {
 
   Ctx ctx() {
     Ctx c{arena, *cfg, *weights, resolve_gate(opt.gate, *cfg)};
+    c.outputs = opt.outputs;
     c.tap = opt.tap;
     c.tap_user = opt.tap_user;
     c.H = opt.height;
@@ -113,6 +114,9 @@ Status check_options(const ModelConfig& cfg, const StreamOptions& opt, std::stri
   if (opt.width > 8192 || opt.height > 8192)
     return fail(err, Status::invalid_argument, "input size is larger than 8192 pixels");
   if (opt.threads < 0) return fail(err, Status::invalid_argument, "threads must be >= 0");
+  if (opt.outputs & ~unsigned(output_all))
+    return fail(err, Status::invalid_argument,
+                "outputs has bits that name no output: " + std::to_string(opt.outputs));
   const GateOptions& g = opt.gate;
   const int D = cfg.dec_depth;
   const GateParams gp = resolve_gate(g, cfg);

@@ -51,3 +51,6 @@ set_tests_properties(test_gating PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
 mut3r_test(test_shapes test_shapes.cpp)
 set_tests_properties(test_shapes PROPERTIES FIXTURES_REQUIRED golden_gguf)
+
+mut3r_test(test_outputs test_outputs.cpp)
+set_tests_properties(test_outputs PROPERTIES FIXTURES_REQUIRED golden_gguf)

@@ -688,6 +688,42 @@ TEST_CASE("C API: a golden model through the C interface") {
           2e-4f * max_abs(ref_pts.data.data(), n));
   }
   mut3r_stream_free(s);
+
+  // An output selection: the self-view maps only; the rest come back NULL.
+  CHECK(gopt.outputs == MUT3R_OUTPUT_ALL);
+  mut3r_stream_options sel = gopt;
+  sel.outputs = MUT3R_OUTPUT_ALL + 1;
+  s = reinterpret_cast<mut3r_stream*>(0x1);
+  CHECK(mut3r_stream_create(m, &sel, &s) == MUT3R_INVALID_ARGUMENT);
+  CHECK(std::string(mut3r_last_error()).find("outputs") != std::string::npos);
+  CHECK(s == nullptr);
+  sel.outputs = MUT3R_OUTPUT_SELF;
+  size_t sel_plan = 0, all_plan = 0;
+  REQUIRE(mut3r_stream_plan_arena_bytes(m, &sel, &sel_plan) == MUT3R_OK);
+  REQUIRE(mut3r_stream_plan_arena_bytes(m, &gopt, &all_plan) == MUT3R_OK);
+  CHECK(sel_plan < all_plan);
+  rc = mut3r_stream_create(m, &sel, &s);
+  REQUIRE_MESSAGE(rc == MUT3R_OK, mut3r_last_error());
+  {
+    mut3r::NpyArray in, ref_pts;
+    std::string err;
+    REQUIRE(mut3r::npy_read(g + "/inputs/img_000.npy", &in, &err) == Status::ok);
+    REQUIRE(mut3r::npy_read(g + "/mut3r/default/000_pts3d_in_self_view.npy", &ref_pts, &err) == Status::ok);
+    mut3r_frame fr;
+    rc = mut3r_stream_step(s, in.data.data(), &fr);
+    REQUIRE_MESSAGE(rc == MUT3R_OK, mut3r_last_error());
+    REQUIRE(fr.pts3d_in_self_view != nullptr);
+    CHECK(fr.conf_self != nullptr);
+    CHECK(fr.pts3d_in_other_view == nullptr);
+    CHECK(fr.conf == nullptr);
+    CHECK(fr.rgb == nullptr);
+    CHECK(fr.motion == nullptr);
+    CHECK(fr.gated == 1);
+    const size_t n = ref_pts.data.size();
+    CHECK(max_diff(fr.pts3d_in_self_view, ref_pts.data.data(), n) <=
+          2e-4f * max_abs(ref_pts.data.data(), n));
+  }
+  mut3r_stream_free(s);
   mut3r_model_free(m);
 
   // load_memory on the same bytes.

@@ -93,11 +93,13 @@ TEST_CASE("Stream::step does no heap allocation, from the first frame on") {
     mut3r::StreamOptions opt;
     opt.height = int(frames[0].shape[2]);
     opt.width = int(frames[0].shape[3]);
-    for (int variant = 0; variant < 4; variant++) {
-      // 0: ungated, own arena; 1: ungated, caller's arena; 2: two-pass gating; 3: streaming.
+    for (int variant = 0; variant < 5; variant++) {
+      // 0: ungated, own arena; 1: ungated, caller's arena; 2: two-pass gating; 3: streaming;
+      // 4: two-pass, self-view maps only.
       const bool caller_arena = variant == 1;
       opt.gate.enabled = variant >= 2;
       opt.gate.mode = variant == 3 ? mut3r::GateMode::streaming : mut3r::GateMode::two_pass;
+      opt.outputs = variant == 4 ? unsigned(mut3r::output_self) : unsigned(mut3r::output_all);
       CAPTURE(variant);
       std::vector<unsigned char> buf;
       if (caller_arena) {

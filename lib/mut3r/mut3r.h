@@ -76,10 +76,25 @@ struct GateOptions {
   const float* score_override = nullptr;
 };
 
+// The maps a stream computes (StreamOptions::outputs, an OR of these). A map that is not asked
+// for is not computed (its head branch is skipped: the world map's branch includes the
+// final_transform blocks), takes no arena, and its FrameOutputs pointer is null. The camera
+// pose and the recurrent state are computed on every frame whatever is asked: the state (and
+// so every later frame) never depends on the selection, and the pose head costs next to
+// nothing.
+enum OutputFlags : unsigned {
+  output_self = 1u << 0,    // pts3d_in_self_view, conf_self: points in the frame's camera
+  output_world = 1u << 1,   // pts3d_in_other_view, conf: points in the world (first) frame
+  output_rgb = 1u << 2,     // rgb
+  output_motion = 1u << 3,  // motion: the MUT3R score (computed for gating all the same)
+  output_all = output_self | output_world | output_rgb | output_motion,
+};
+
 struct StreamOptions {
   int width = 0;    // fixed input size in pixels, multiples of the patch size
   int height = 0;
   int threads = 0;  // 0: OpenMP default
+  unsigned outputs = output_all;  // OutputFlags; 0: pose and state only
   // Optional caller-owned arena (aligned to 64 bytes); if null, the stream allocates one at
   // create(). Use Stream::plan_arena_bytes to size it.
   void* arena = nullptr;
@@ -100,17 +115,20 @@ struct StageTimes {
 };
 
 // One frame's outputs: views into the stream's arena, valid until the next step()/reset().
+// A map not asked for in StreamOptions::outputs is null (it was not computed).
 struct FrameOutputs {
   int width = 0, height = 0;             // H x W pixels
   int grid_w = 0, grid_h = 0;            // patch grid
-  const float* pts3d_in_self_view = nullptr;   // [H, W, 3]
-  const float* conf_self = nullptr;            // [H, W]
-  const float* pts3d_in_other_view = nullptr;  // [H, W, 3]
-  const float* conf = nullptr;                 // [H, W]
-  const float* rgb = nullptr;                  // [H, W, 3], in [-1, 1]
-  float camera_pose[7] = {};                   // tx ty tz qw qx qy qz (camera-to-world)
-  float camera_c2w[16] = {};                   // row-major 4x4
-  const float* motion = nullptr;  // [grid_h, grid_w] MUT3R score g that gated this frame (0: not gated)
+  const float* pts3d_in_self_view = nullptr;   // [H, W, 3]; null without output_self
+  const float* conf_self = nullptr;            // [H, W];    null without output_self
+  const float* pts3d_in_other_view = nullptr;  // [H, W, 3]; null without output_world
+  const float* conf = nullptr;                 // [H, W];    null without output_world
+  const float* rgb = nullptr;                  // [H, W, 3], in [-1, 1]; null without output_rgb
+  float camera_pose[7] = {};                   // tx ty tz qw qx qy qz (camera-to-world); always
+  float camera_c2w[16] = {};                   // row-major 4x4; always
+  // [grid_h, grid_w] MUT3R score g that gated this frame (0: not gated); null without
+  // output_motion.
+  const float* motion = nullptr;
   bool gated = false;             // whether this frame was gated
   StageTimes timing;
   int frame_index = 0;

@@ -47,6 +47,15 @@ extern "C" {
 #define MUT3R_GATE_TWO_PASS 0  /* ungated probe pass, then the gated pass (exact; default) */
 #define MUT3R_GATE_STREAMING 1 /* one pass: frame t is gated with frame t-1's score */
 
+/* The maps a stream computes (mut3r_stream_options.outputs, an OR of these; mut3r::OutputFlags).
+   A map not asked for is not computed, takes no arena and comes back NULL in mut3r_frame. The
+   camera pose and the recurrent state are computed on every frame whatever is asked. */
+#define MUT3R_OUTPUT_SELF 1u   /* pts3d_in_self_view, conf_self */
+#define MUT3R_OUTPUT_WORLD 2u  /* pts3d_in_other_view, conf */
+#define MUT3R_OUTPUT_RGB 4u    /* rgb */
+#define MUT3R_OUTPUT_MOTION 8u /* motion */
+#define MUT3R_OUTPUT_ALL 15u
+
 /* Head types (mut3r::HeadType). */
 #define MUT3R_HEAD_LINEAR 0
 #define MUT3R_HEAD_DPT 1
@@ -72,12 +81,13 @@ typedef struct mut3r_stream_options {
   int width;   /* fixed input size in pixels, multiples of the patch size */
   int height;
   int threads; /* 0: default thread count */
+  unsigned outputs; /* OR of MUT3R_OUTPUT_* (default MUT3R_OUTPUT_ALL); 0: pose and state only */
   /* Optional caller-owned arena, aligned to 64 bytes; NULL: the stream allocates one at
      create. Size it with mut3r_stream_plan_arena_bytes. */
   void* arena;
   size_t arena_size;
   /* MUT3R motion gating (see mut3r::GateOptions). mut3r_stream_options_init sets gating on
-     with the defaults below; a zeroed struct means plain CUT3R. */
+     with the defaults below; a zeroed struct means plain CUT3R (and no maps: outputs 0). */
   int gate;              /* 1: gated (default), 0: plain CUT3R; the fields below then unused */
   int gate_mode;         /* MUT3R_GATE_TWO_PASS (default) or MUT3R_GATE_STREAMING */
   float gate_beta;       /* gate sharpness, >= 0 (default 1); 0 disables the effect */
@@ -95,19 +105,21 @@ typedef struct mut3r_stream_options {
 } mut3r_stream_options;
 
 /* One frame's outputs. The arrays point into the stream's arena and stay valid until the
-   next mut3r_stream_step / mut3r_stream_reset / mut3r_stream_free on that stream. */
+   next mut3r_stream_step / mut3r_stream_reset / mut3r_stream_free on that stream. A map not
+   asked for in mut3r_stream_options.outputs is NULL. */
 typedef struct mut3r_frame {
   int width, height;                /* H x W pixels */
   int grid_w, grid_h;               /* patch grid */
-  const float* pts3d_in_self_view;  /* [H, W, 3] points in this frame's camera */
-  const float* conf_self;           /* [H, W] confidence (>= 1) of the above */
-  const float* pts3d_in_other_view; /* [H, W, 3] points in the world (frame 0) frame */
-  const float* conf;                /* [H, W] */
-  const float* rgb;                 /* [H, W, 3] predicted colour in [-1, 1] */
-  float camera_pose[7];             /* tx ty tz qw qx qy qz, camera-to-world */
-  float camera_c2w[16];             /* row-major 4x4 camera-to-world */
+  const float* pts3d_in_self_view;  /* [H, W, 3] points in this frame's camera (OUTPUT_SELF) */
+  const float* conf_self;           /* [H, W] confidence (>= 1) of the above (OUTPUT_SELF) */
+  const float* pts3d_in_other_view; /* [H, W, 3] points in the world (frame 0) frame
+                                       (OUTPUT_WORLD) */
+  const float* conf;                /* [H, W] confidence of the above (OUTPUT_WORLD) */
+  const float* rgb;                 /* [H, W, 3] predicted colour in [-1, 1] (OUTPUT_RGB) */
+  float camera_pose[7];             /* tx ty tz qw qx qy qz, camera-to-world; always */
+  float camera_c2w[16];             /* row-major 4x4 camera-to-world; always */
   const float* motion;              /* [grid_h, grid_w] motion score g that gated this frame;
-                                       0 (or NULL) when not gated */
+                                       0 when not gated (OUTPUT_MOTION) */
   int gated;                        /* 1 if this frame was gated */
   int frame_index;                  /* 0 for the first frame after create / reset */
 } mut3r_frame;
@@ -127,7 +139,8 @@ void mut3r_model_free(mut3r_model* model);
 /* Fills *info with the architecture numbers of a loaded model. */
 int mut3r_model_info(const mut3r_model* model, mut3r_model_config* info);
 
-/* Fills the defaults: sizes 0, threads 0, no arena, MUT3R gating on with its defaults. */
+/* Fills the defaults: sizes 0, threads 0, all outputs, no arena, MUT3R gating on with its
+   defaults. */
 void mut3r_stream_options_init(mut3r_stream_options* opt);
 
 /* Arena bytes a stream with these options needs. */

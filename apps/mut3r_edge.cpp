@@ -67,6 +67,9 @@ void print_usage(FILE* f) {
           "  --conf-thr X        keep a pixel in points.ply if conf_self > X (default 1.5)\n"
           "  --npy               also write every model output of frame t as\n"
           "                      OUTDIR/<ttt>_<key>.npy (float32, CUT3R's shapes)\n"
+          "  --outputs LIST      what to compute and write, a comma-separated subset of\n"
+          "                      self, world, rgb, pose, motion (default: all); see below.\n"
+          "                      world and rgb have only .npy files: they need --npy\n"
           "  --no-gate           plain CUT3R: no MUT3R motion gating (default: gated)\n"
           "  --gate-mode M       two-pass (default: an ungated probe pass, then the gated pass)\n"
           "                      or streaming (one pass; frame t uses frame t-1's score)\n"
@@ -77,20 +80,30 @@ void print_usage(FILE* f) {
           "  -q, --quiet         print nothing but errors\n"
           "  -h, --help          show this help and exit\n"
           "\n"
-          "outputs in OUTDIR:\n"
-          "  points.ply          world point cloud of all frames (binary PLY, xyz float + rgb)\n"
+          "outputs in OUTDIR (the --outputs name that writes each in brackets):\n"
+          "  points.ply          world point cloud of all frames (binary PLY, xyz float + rgb):\n"
+          "                      the self-view points placed by the poses [self]\n"
           "  depth/<t>.png       16-bit depth in millimetres (0 = none), t = 000000, 000001, ...\n"
-          "  depth/<t>.npy       float32 [H,W] depth in metres (z in the frame's camera)\n"
-          "  conf/<t>.npy        float32 [H,W] confidence conf_self (>= 1)\n"
+          "                      [self]\n"
+          "  depth/<t>.npy       float32 [H,W] depth in metres (z in the frame's camera) [self]\n"
+          "  conf/<t>.npy        float32 [H,W] confidence conf_self (>= 1) [self]\n"
           "  motion/<t>.npy      float32 [H/16,W/16] MUT3R motion score g that gated frame t\n"
-          "                      (0 = static; all zeros for an ungated frame); not with --no-gate\n"
+          "                      (0 = static; all zeros for an ungated frame); not with\n"
+          "                      --no-gate [motion]\n"
           "  motion/<t>.png      the same as a colour heat map at input resolution (nearest\n"
           "                      upsampling; fixed scale 0 black .. 0.5 red .. 1 light yellow)\n"
+          "                      [motion]\n"
           "  trajectory.txt      camera-to-world poses, TUM format: t tx ty tz qx qy qz qw\n"
-          "  <ttt>_<key>.npy     with --npy: pts3d_in_self_view [1,H,W,3], conf_self [1,H,W],\n"
-          "                      pts3d_in_other_view [1,H,W,3], conf [1,H,W], rgb [1,H,W,3],\n"
-          "                      camera_pose [1,7], camera_c2w [1,4,4], motion [N] (zeros if\n"
-          "                      the frame was not gated)\n"
+          "                      [pose]\n"
+          "  <ttt>_<key>.npy     with --npy: pts3d_in_self_view [1,H,W,3], conf_self [1,H,W]\n"
+          "                      [self]; pts3d_in_other_view [1,H,W,3], conf [1,H,W] [world];\n"
+          "                      rgb [1,H,W,3] [rgb]; camera_pose [1,7], camera_c2w [1,4,4]\n"
+          "                      [pose]; motion [N] (zeros if the frame was not gated) [motion]\n"
+          "\n"
+          "The engine computes only what is written: the world-frame and colour branches of\n"
+          "the heads run only for their .npy files (--npy, and in --outputs or by default).\n"
+          "The pose and the recurrent state are computed on every frame, so the selection\n"
+          "never changes the values written.\n"
           "\n"
           "exit status: 0 success, 1 error (model, frames, outputs), 2 bad command line.\n",
           kProg);
@@ -127,6 +140,42 @@ bool parse_size(const std::string& s, int* w, int* h) {
   return parse_int(s.substr(0, x), 1, 1 << 16, w) && parse_int(s.substr(x + 1), 1, 1 << 16, h);
 }
 
+// --outputs: what the run writes (and so what the engine computes).
+struct OutputSelection {
+  bool self = true, world = true, rgb = true, pose = true, motion = true;
+  bool given = false;  // --outputs was on the command line
+};
+
+// "self,world,rgb,pose,motion" or any non-empty subset.
+OutputSelection parse_outputs(const std::string& v) {
+  OutputSelection o;
+  o.self = o.world = o.rgb = o.pose = o.motion = false;
+  o.given = true;
+  size_t start = 0;
+  while (true) {
+    const size_t comma = v.find(',', start);
+    const std::string name =
+        v.substr(start, comma == std::string::npos ? std::string::npos : comma - start);
+    if (name == "self")
+      o.self = true;
+    else if (name == "world")
+      o.world = true;
+    else if (name == "rgb")
+      o.rgb = true;
+    else if (name == "pose")
+      o.pose = true;
+    else if (name == "motion")
+      o.motion = true;
+    else
+      usage_error("bad --outputs '" + v + "': " +
+                  (name.empty() ? std::string("empty name") : "unknown output '" + name + "'") +
+                  " (expected a comma-separated list of self, world, rgb, pose, motion)");
+    if (comma == std::string::npos) break;
+    start = comma + 1;
+  }
+  return o;
+}
+
 struct Options {
   std::string model;
   std::string outdir;
@@ -138,6 +187,7 @@ struct Options {
   std::string isa;
   float conf_thr = 1.5f;
   bool npy = false;
+  OutputSelection outputs;
   bool no_gate = false;
   bool gate_opts = false;  // any --gate-* given
   mut3r::GateOptions gate;
@@ -213,6 +263,8 @@ Options parse_args(int argc, char** argv) {
     } else if (name == "--npy") {
       no_value();
       o.npy = true;
+    } else if (name == "--outputs") {
+      o.outputs = parse_outputs(value());
     } else if (name == "--no-gate") {
       no_value();
       o.no_gate = true;
@@ -272,6 +324,17 @@ Options parse_args(int argc, char** argv) {
   if (o.help) return o;
   if (o.no_gate && o.gate_opts)
     usage_error("--no-gate cannot be combined with --beta, --tau, --gates or --gate-* options");
+  // An output asked for by name must write something.
+  if (o.outputs.given && !o.npy) {
+    if (o.outputs.world)
+      usage_error(
+          "--outputs world: the world-frame points are written only as .npy files; add --npy");
+    if (o.outputs.rgb)
+      usage_error("--outputs rgb: the predicted colours are written only as .npy files; add --npy");
+    if (o.outputs.motion && o.no_gate)
+      usage_error("--outputs motion with --no-gate: ungated frames have no motion files; add --npy "
+                  "for the all-zero motion.npy, or drop --no-gate");
+  }
   if (o.model.empty()) usage_error("no model given (-m MODEL.gguf; see --help)");
   if (o.outdir.empty()) usage_error("no output folder given (-o OUTDIR; see --help)");
   if (o.inputs.empty()) usage_error("no frames given (FRAME... or a folder; see --help)");
@@ -475,26 +538,35 @@ int run(const Options& o) {
               std::to_string(H) + " at long side " + std::to_string(long_side) +
               ", not a positive multiple of the patch size " + std::to_string(patch));
 
+  // What is written: the selection, less what has no file in this run (world and rgb only
+  // have .npy files; ungated motion is all zeros, written only with --npy).
+  const bool gated = !o.no_gate;
+  const OutputSelection& sel = o.outputs;
+  const bool write_world = sel.world && o.npy, write_rgb = sel.rgb && o.npy;
+  const bool motion_files = sel.motion && gated;
+
   // Output folders and files.
   std::string why;
   const std::string depth_dir = join(o.outdir, "depth"), conf_dir = join(o.outdir, "conf"),
                     motion_dir = join(o.outdir, "motion");
-  const bool gated = !o.no_gate;
-  if (!make_dirs(o.outdir, &why) || !make_dirs(depth_dir, &why) || !make_dirs(conf_dir, &why) ||
-      (gated && !make_dirs(motion_dir, &why)))
+  if (!make_dirs(o.outdir, &why) || (sel.self && !make_dirs(depth_dir, &why)) ||
+      (sel.self && !make_dirs(conf_dir, &why)) || (motion_files && !make_dirs(motion_dir, &why)))
     run_error("cannot create output folder: " + why);
   mut3r::PlyWriter ply;  // a run stopped by an error still leaves a valid file
-  if (ply.open(join(o.outdir, "points.ply"), &why) != mut3r::Status::ok) run_error(why);
+  if (sel.self && ply.open(join(o.outdir, "points.ply"), &why) != mut3r::Status::ok) run_error(why);
   const std::string traj_path = join(o.outdir, "trajectory.txt");
-  FILE* traj = fopen(traj_path.c_str(), "w");
-  if (!traj) run_error("cannot write " + traj_path + ": " + strerror(errno));
+  FILE* traj = nullptr;
+  if (sel.pose) {
+    traj = fopen(traj_path.c_str(), "w");
+    if (!traj) run_error("cannot write " + traj_path + ": " + strerror(errno));
+  }
   struct Closer {
     FILE*& f;
     ~Closer() {
       if (f) fclose(f);
     }
   } traj_closer{traj};
-  fprintf(traj, "# timestamp tx ty tz qx qy qz qw\n");
+  if (traj) fprintf(traj, "# timestamp tx ty tz qx qy qz qw\n");
 
   // The stream and every per-frame buffer, allocated once.
   mut3r::StreamOptions sopt;
@@ -503,20 +575,23 @@ int run(const Options& o) {
   sopt.threads = o.threads;
   sopt.gate = o.gate;
   sopt.gate.enabled = gated;
+  sopt.outputs = (sel.self ? mut3r::output_self : 0u) | (write_world ? mut3r::output_world : 0u) |
+                 (write_rgb ? mut3r::output_rgb : 0u) | (sel.motion ? mut3r::output_motion : 0u);
   mut3r::Stream stream;
   if (stream.create(model, sopt, &err) != mut3r::Status::ok)
     run_error("cannot create a " + std::to_string(W) + "x" + std::to_string(H) + " stream: " + err);
 
   const size_t HW = size_t(W) * size_t(H);
   std::vector<float> chw(3 * HW);
-  std::vector<float> depth(HW);
-  std::vector<uint16_t> depth16(HW);
-  std::vector<float> world_xyz(3 * HW);
-  std::vector<uint8_t> world_rgb(3 * HW);
+  const size_t self_px = sel.self ? HW : 0;  // buffers of the self-view files
+  std::vector<float> depth(self_px);
+  std::vector<uint16_t> depth16(self_px);
+  std::vector<float> world_xyz(3 * self_px);
+  std::vector<uint8_t> world_rgb(3 * self_px);
   const int gw = W / patch, gh = H / patch;
   const size_t n_patches = size_t(gw) * size_t(gh);
   const std::vector<float> no_motion(n_patches, 0.0f);  // frames that were not gated
-  std::vector<uint8_t> heat(size_t(W) * H * 3);          // motion heat map
+  std::vector<uint8_t> heat(motion_files ? HW * 3 : 0);  // motion heat map
   const std::vector<int64_t> shape_hw = {H, W}, shape_1hw = {1, H, W}, shape_1hw3 = {1, H, W, 3},
                              shape_pose = {1, 7}, shape_c2w = {1, 4, 4},
                              shape_grid = {gh, gw}, shape_g = {int64_t(n_patches)};
@@ -531,8 +606,14 @@ int run(const Options& o) {
                double(o.gate.beta), double(o.gate.tau), o.gate.layer_begin, l1);
       g = b;
     }
-    fprintf(stderr, "%s: %d frame%s at %dx%d (long side %d), model %s, gating %s\n", kProg,
-            n_frames, n_frames == 1 ? "" : "s", W, H, long_side, o.model.c_str(), g.c_str());
+    std::string list;
+    for (auto item : {std::make_pair(sel.self, "self"), std::make_pair(write_world, "world"),
+                      std::make_pair(write_rgb, "rgb"), std::make_pair(sel.pose, "pose"),
+                      std::make_pair(sel.motion && (gated || o.npy), "motion")})
+      if (item.first) list += std::string(list.empty() ? "" : ",") + item.second;
+    fprintf(stderr, "%s: %d frame%s at %dx%d (long side %d), model %s, gating %s, outputs %s\n",
+            kProg, n_frames, n_frames == 1 ? "" : "s", W, H, long_side, o.model.c_str(), g.c_str(),
+            list.empty() ? "none" : list.c_str());
   }
 
   Stat st_total, st_load, st_step, st_write;
@@ -560,42 +641,45 @@ int run(const Options& o) {
     mut3r::FrameOutputs out;
     if (stream.step(chw.data(), &out, &err) != mut3r::Status::ok)
       run_error("frame " + fr.name + ": model step failed: " + err);
-    if (out.width != W || out.height != H || !out.pts3d_in_self_view || !out.conf_self)
-      run_error("frame " + fr.name + ": the engine returned no outputs of the input size");
+    if (out.width != W || out.height != H ||
+        (sel.self && (!out.pts3d_in_self_view || !out.conf_self)) ||
+        (write_world && (!out.pts3d_in_other_view || !out.conf)) || (write_rgb && !out.rgb))
+      run_error("frame " + fr.name + ": the engine did not return the outputs asked for");
     const auto t2 = Clock::now();
 
-    // World points X_w = R X_self + t (camera-to-world), conf_self > threshold.
-    const float* c2w = out.camera_c2w;
+    std::string e2;
     const float* P = out.pts3d_in_self_view;
     const float* C = out.conf_self;
-    size_t n_pts = 0;
-    for (size_t i = 0; i < HW; i++) {
-      const float x = P[3 * i], y = P[3 * i + 1], z = P[3 * i + 2];
-      depth[i] = z;
-      depth16[i] = depth_mm(z);
-      if (!(C[i] > o.conf_thr)) continue;
-      float* xw = &world_xyz[3 * n_pts];
-      for (int r = 0; r < 3; r++)
-        xw[r] = c2w[4 * r] * x + c2w[4 * r + 1] * y + c2w[4 * r + 2] * z + c2w[4 * r + 3];
-      if (!std::isfinite(xw[0]) || !std::isfinite(xw[1]) || !std::isfinite(xw[2])) continue;
-      uint8_t* rgb = &world_rgb[3 * n_pts];
-      rgb[0] = to_u8(chw[i]);
-      rgb[1] = to_u8(chw[HW + i]);
-      rgb[2] = to_u8(chw[2 * HW + i]);
-      n_pts++;
+    if (sel.self) {
+      // World points X_w = R X_self + t (camera-to-world), conf_self > threshold.
+      const float* c2w = out.camera_c2w;
+      size_t n_pts = 0;
+      for (size_t i = 0; i < HW; i++) {
+        const float x = P[3 * i], y = P[3 * i + 1], z = P[3 * i + 2];
+        depth[i] = z;
+        depth16[i] = depth_mm(z);
+        if (!(C[i] > o.conf_thr)) continue;
+        float* xw = &world_xyz[3 * n_pts];
+        for (int r = 0; r < 3; r++)
+          xw[r] = c2w[4 * r] * x + c2w[4 * r + 1] * y + c2w[4 * r + 2] * z + c2w[4 * r + 3];
+        if (!std::isfinite(xw[0]) || !std::isfinite(xw[1]) || !std::isfinite(xw[2])) continue;
+        uint8_t* rgb = &world_rgb[3 * n_pts];
+        rgb[0] = to_u8(chw[i]);
+        rgb[1] = to_u8(chw[HW + i]);
+        rgb[2] = to_u8(chw[2 * HW + i]);
+        n_pts++;
+      }
+      if (ply.append(world_xyz.data(), world_rgb.data(), n_pts, &why) != mut3r::Status::ok)
+        run_error(why);
+      if (mut3r::png_write_gray16(frame_file(depth_dir, "%06d.png", t), depth16.data(), W, H,
+                                  &e2) != mut3r::Status::ok)
+        run_error(e2);
+      write_npy(frame_file(depth_dir, "%06d.npy", t), depth.data(), shape_hw);
+      write_npy(frame_file(conf_dir, "%06d.npy", t), C, shape_hw);
     }
-    if (ply.append(world_xyz.data(), world_rgb.data(), n_pts, &why) != mut3r::Status::ok)
-      run_error(why);
-
-    std::string e2;
-    if (mut3r::png_write_gray16(frame_file(depth_dir, "%06d.png", t), depth16.data(), W, H, &e2) !=
-        mut3r::Status::ok)
-      run_error(e2);
-    write_npy(frame_file(depth_dir, "%06d.npy", t), depth.data(), shape_hw);
-    write_npy(frame_file(conf_dir, "%06d.npy", t), C, shape_hw);
-    fprintf(traj, "%s\n", mut3r::tum_line(double(t), out.camera_pose).c_str());
+    if (traj) fprintf(traj, "%s\n", mut3r::tum_line(double(t), out.camera_pose).c_str());
     const float* motion = out.gated && out.motion ? out.motion : no_motion.data();
-    if (gated) {
+    if (motion_files) {
       write_npy(frame_file(motion_dir, "%06d.npy", t), motion, shape_grid);
       mut3r::motion_heatmap_rgb8(motion, gw, gh, W / gw, heat.data());
       if (mut3r::png_write_rgb8(frame_file(motion_dir, "%06d.png", t), heat.data(), W, H, &e2) !=
@@ -607,16 +691,20 @@ int run(const Options& o) {
       char prefix[32];
       snprintf(prefix, sizeof prefix, "%03d_", t);
       const std::string p = join(o.outdir, prefix);
-      if (!out.pts3d_in_other_view || !out.conf || !out.rgb)
-        run_error("frame " + fr.name + ": the engine returned incomplete outputs");
-      write_npy(p + "pts3d_in_self_view.npy", P, shape_1hw3);
-      write_npy(p + "conf_self.npy", C, shape_1hw);
-      write_npy(p + "pts3d_in_other_view.npy", out.pts3d_in_other_view, shape_1hw3);
-      write_npy(p + "conf.npy", out.conf, shape_1hw);
-      write_npy(p + "rgb.npy", out.rgb, shape_1hw3);
-      write_npy(p + "camera_pose.npy", out.camera_pose, shape_pose);
-      write_npy(p + "camera_c2w.npy", out.camera_c2w, shape_c2w);
-      write_npy(p + "motion.npy", motion, shape_g);
+      if (sel.self) {
+        write_npy(p + "pts3d_in_self_view.npy", P, shape_1hw3);
+        write_npy(p + "conf_self.npy", C, shape_1hw);
+      }
+      if (write_world) {
+        write_npy(p + "pts3d_in_other_view.npy", out.pts3d_in_other_view, shape_1hw3);
+        write_npy(p + "conf.npy", out.conf, shape_1hw);
+      }
+      if (write_rgb) write_npy(p + "rgb.npy", out.rgb, shape_1hw3);
+      if (sel.pose) {
+        write_npy(p + "camera_pose.npy", out.camera_pose, shape_pose);
+        write_npy(p + "camera_c2w.npy", out.camera_c2w, shape_c2w);
+      }
+      if (sel.motion) write_npy(p + "motion.npy", motion, shape_g);
     }
     const auto t3 = Clock::now();
 
@@ -631,15 +719,20 @@ int run(const Options& o) {
               total);
   }
 
-  if (ply.finish(&why) != mut3r::Status::ok) run_error(why);
-  bool traj_ok = fflush(traj) == 0 && !ferror(traj);
-  traj_ok = fclose(traj) == 0 && traj_ok;
-  traj = nullptr;
-  if (!traj_ok) run_error("write failed: " + traj_path);
+  if (sel.self && ply.finish(&why) != mut3r::Status::ok) run_error(why);
+  if (traj) {
+    bool traj_ok = fflush(traj) == 0 && !ferror(traj);
+    traj_ok = fclose(traj) == 0 && traj_ok;
+    traj = nullptr;
+    if (!traj_ok) run_error("write failed: " + traj_path);
+  }
 
   if (!o.quiet) {
-    fprintf(stderr, "%s: %d frames, %llu points (conf_self > %g) -> %s\n", kProg, n_frames,
-            (unsigned long long)ply.count(), double(o.conf_thr), o.outdir.c_str());
+    if (sel.self)
+      fprintf(stderr, "%s: %d frames, %llu points (conf_self > %g) -> %s\n", kProg, n_frames,
+              (unsigned long long)ply.count(), double(o.conf_thr), o.outdir.c_str());
+    else
+      fprintf(stderr, "%s: %d frames -> %s\n", kProg, n_frames, o.outdir.c_str());
     fprintf(stderr, "  per frame        mean %8.1f ms  min %8.1f ms  max %8.1f ms\n",
             st_total.mean(), st_total.min, st_total.max);
     fprintf(stderr, "  load+preprocess  mean %8.1f ms  min %8.1f ms  max %8.1f ms\n",

@@ -422,6 +422,18 @@ TEST_CASE("cli: help and usage errors") {
   check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--gates", "self,bogus", "f.png"}, d), 2,
               "--gates");
   check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--isa", "bogus", "f.png"}, d), 2, "--isa");
+  // --outputs: unknown or empty names, and names that would write nothing.
+  const Run bad_name = run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs", "self,bogus", "f.png"}, d);
+  check_error(bad_name, 2, "unknown output 'bogus'");
+  CHECK(bad_name.err.find("self, world, rgb, pose, motion") != std::string::npos);
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs", "Self", "f.png"}, d), 2, "'Self'");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs", "", "f.png"}, d), 2, "empty name");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs=self,,pose", "f.png"}, d), 2, "empty name");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs", "self,world", "f.png"}, d), 2, "--npy");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs", "rgb", "f.png"}, d), 2, "--npy");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs", "motion", "--no-gate", "f.png"}, d), 2,
+              "--no-gate");
+  CHECK(r.out.find("--outputs") != std::string::npos);
 }
 
 TEST_CASE("cli: missing model file") {
@@ -607,4 +619,85 @@ TEST_CASE("cli: explicit frame list, --size, --quiet, nested new output folder")
   const size_t ev = ply.find("element vertex ");
   REQUIRE(ev != std::string::npos);
   CHECK(strtoull(ply.c_str() + ev + 15, nullptr, 10) == 6ull * 80 * 48);
+}
+
+namespace {
+
+// The files under `dir`, as paths relative to it, sorted.
+std::vector<std::string> list_files(const std::string& dir, const std::string& rel = "") {
+  std::vector<std::string> out;
+  DIR* d = opendir((dir + rel).c_str());
+  if (!d) return out;
+  while (dirent* e = readdir(d)) {
+    const std::string n = e->d_name;
+    if (n == "." || n == "..") continue;
+    const std::string r = rel + "/" + n;
+    struct stat st;
+    if (stat((dir + r).c_str(), &st) == 0 && S_ISDIR(st.st_mode)) {
+      for (const std::string& f : list_files(dir, r)) out.push_back(f);
+    } else {
+      out.push_back(r);
+    }
+  }
+  closedir(d);
+  std::sort(out.begin(), out.end());
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("cli: --outputs writes only what is asked, the same bytes as a run with every output") {
+  const std::string model = "tiny-dpt";
+  REQUIRE_MESSAGE(exists(gguf(model)), "run convert_golden_models first");
+  const std::string d = fresh_dir("outputs");
+  const std::string frames = golden(model) + "/frames";
+  auto run_with = [&](const std::string& name, std::vector<std::string> extra) {
+    const std::string outdir = d + "/" + name;
+    std::vector<std::string> args = {"-m", gguf(model), "-o", outdir, "--threads", "1"};
+    args.insert(args.end(), extra.begin(), extra.end());
+    args.push_back(frames);
+    Run r = run_edge(args, d);
+    REQUIRE_MESSAGE(r.code == 0, describe(r));
+    return outdir;
+  };
+  const std::string all = run_with("all", {"--npy"});
+  const std::vector<std::string> all_files = list_files(all);
+  auto expect = [&](const std::string& dir, const std::vector<std::string>& kinds) {
+    // Every file of the selected kinds, byte for byte the full run's; no other file.
+    std::vector<std::string> want;
+    for (const std::string& f : all_files)
+      for (const std::string& k : kinds)
+        if (f.find(k) != std::string::npos) {
+          want.push_back(f);
+          break;
+        }
+    CHECK(list_files(dir) == want);
+    for (const std::string& f : want) {
+      CAPTURE(f);
+      CHECK(read_text(dir + f) == read_text(all + f));
+    }
+  };
+  const std::vector<std::string> self_files = {"/points.ply", "/depth/", "/conf/", "_pts3d_in_self_view.npy",
+                                               "_conf_self.npy"};
+  const std::vector<std::string> pose_files = {"/trajectory.txt", "_camera_pose.npy", "_camera_c2w.npy"};
+  const std::vector<std::string> motion_files = {"/motion/", "_motion.npy"};
+  const std::vector<std::string> world_files = {"_pts3d_in_other_view.npy", "_conf.npy"};
+  REQUIRE(all_files.size() > 50);
+  {
+    std::vector<std::string> k = self_files;
+    k.insert(k.end(), pose_files.begin(), pose_files.end());
+    expect(run_with("self_pose", {"--npy", "--outputs", "self,pose"}), k);
+  }
+  {
+    std::vector<std::string> k = world_files;
+    k.push_back("_rgb.npy");
+    expect(run_with("world_rgb", {"--npy", "--outputs", "world,rgb"}), k);
+  }
+  expect(run_with("motion", {"--outputs", "motion"}), {"/motion/"});
+  // Without --npy and --outputs: every file but the per-frame .npy outputs ("_<key>.npy").
+  std::vector<std::string> k = self_files;
+  k.insert(k.end(), pose_files.begin(), pose_files.end());
+  k.insert(k.end(), motion_files.begin(), motion_files.end());
+  k.erase(std::remove_if(k.begin(), k.end(), [](const std::string& s) { return s[0] == '_'; }), k.end());
+  expect(run_with("default", {}), k);
 }

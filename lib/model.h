@@ -29,7 +29,7 @@ struct StreamState {
   float* init_state = nullptr;  // [S, Cd]   decoder_embed_state(register_tokens), computed once
   int32_t* img_pos = nullptr;   // [1+N, 2]  (y, x); row 0 is the pose token at (-1, -1)
   int32_t* state_pos = nullptr; // [S, 2]
-  // Outputs of the last frame.
+  // Outputs of the last frame (null: not asked for, see StreamOptions::outputs).
   float* pts_self = nullptr;    // [H, W, 3]
   float* conf_self = nullptr;   // [H, W]
   float* pts_other = nullptr;   // [H, W, 3]
@@ -60,6 +60,7 @@ struct Ctx {
   const ModelConfig& cfg;
   const ModelWeights& w;
   GateParams gate;
+  unsigned outputs = output_all;  // OutputFlags: the maps this stream computes
   TapFn tap = nullptr;
   void* tap_user = nullptr;
   int H = 0, W = 0;        // pixels
@@ -78,5 +79,12 @@ void stream_state_init(Ctx& c, StreamState* s);
 void stream_state_reset(Ctx& c, StreamState* s);
 // Runs frame `t` on a normalised [3, H, W] image and updates the state.
 void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t);
+
+// The DPT head's full-resolution end, from refinenet1's RCU output t [F, h, w]: its x2
+// upsampling and 1x1 out_conv, head0 (3x3), x2 upsampling, head2 (3x3, ReLU) and head4 (1x1),
+// into out [C_out, 4h, 4w], computed `band` output rows at a time with the halo rows each step
+// reads. Any band height gives the same values bit for bit; band >= 4h is the whole-map
+// computation. (Part of frame_forward; declared here for the tests.)
+void dpt_tail_forward(Ctx& c, const DptW& W, const float* t, int h, int w, int band, float* out);
 
 }  // namespace mut3r

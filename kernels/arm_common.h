@@ -111,24 +111,24 @@ struct Q8NeonCommon {
     }
     for (int t = 0; t < 4; t++) colsum[t] = 0;
   }
-  // Same rule as q8_quantize_rows_generic: d = amax / 127, q = trunc(|x/d| + 0.5) * sign.
-  static void quantize_row(const float* x, int64_t K, int8_t* q, float* d) {
-    const float32x4_t half = vdupq_n_f32(0.5f), zero = vdupq_n_f32(0.0f);
-    for (int64_t b = 0; b < K / 32; b++) {
-      float32x4_t v[8];
-      float32x4_t m = zero;
-      for (int i = 0; i < 8; i++) {
-        v[i] = vld1q_f32(x + 32 * b + 4 * i);
-        m = vmaxq_f32(m, vabsq_f32(v[i]));
-      }
+  // The quantizer's pieces (see Q8Gemm::quantize_row): max |x| per block of 32 floats, and
+  // q = trunc(|x * inv| + 0.5) * sign, the scalar rule, with inv = 1 / d per block.
+  static void block_absmax(const float* x, int nb, float* amax) {
+    for (int b = 0; b < nb; b++) {
+      float32x4_t m = vabsq_f32(vld1q_f32(x + 32 * b));
+      for (int i = 1; i < 8; i++) m = vmaxq_f32(m, vabsq_f32(vld1q_f32(x + 32 * b + 4 * i)));
       float32x2_t m2 = vpmax_f32(vget_low_f32(m), vget_high_f32(m));
       m2 = vpmax_f32(m2, m2);
-      const float dd = vget_lane_f32(m2, 0) / 127.0f;
-      const float id = dd > 0.0f ? 1.0f / dd : 0.0f;
-      d[b] = dd;
+      amax[b] = vget_lane_f32(m2, 0);
+    }
+  }
+  static void quantize_blocks(const float* x, int nb, const float* inv, int8_t* q) {
+    const float32x4_t half = vdupq_n_f32(0.5f), zero = vdupq_n_f32(0.0f);
+    for (int b = 0; b < nb; b++) {
+      const float32x4_t id = vdupq_n_f32(inv[b]);
       int16x4_t h[8];
       for (int i = 0; i < 8; i++) {
-        const float32x4_t t = vmulq_f32(v[i], vdupq_n_f32(id));
+        const float32x4_t t = vmulq_f32(vld1q_f32(x + 32 * b + 4 * i), id);
         const int32x4_t u = vcvtq_s32_f32(vaddq_f32(vabsq_f32(t), half));
         h[i] = vmovn_s32(vbslq_s32(vcltq_f32(t, zero), vnegq_s32(u), u));
       }

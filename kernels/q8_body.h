@@ -10,13 +10,15 @@
 //                      in Q8 blocks of 32
 //   OFFSET             activations stored as q + 128 (u8 x s8 instructions); the panel then
 //                      carries -128 * sum(w) per block and column to undo it
-//   quantize_row(x, K, q, d)            one row to Q8 (bit-identical to the scalar rule)
+//   block_absmax(x, nb, amax)           max |x| of each block of 32 floats
+//   quantize_blocks(x, nb, inv, q)      blocks to int8 with inv = 1 / d (q + 128 if OFFSET)
 //   pack_groups(src[rows], bq, ...)     see pack() below
 //   zero(), load(p), bcast(p), prep(a), dot(acc, prepped, b), tofloat(acc), ...
 //
 // Included by an isa_*.cpp after simd_body.h; internal linkage like the f32 body.
 #pragma once
 
+#include <algorithm>
 #include <cstdint>
 #include <cstring>
 
@@ -156,6 +158,25 @@ struct Q8Gemm {
     return best;
   }
 
+  // One row of nbk blocks to Q8, bit-identical to q8_quantize_rows_generic. The policy finds
+  // each block's max |x| and rounds; d = amax / 127 and 1 / d are computed here for a chunk of
+  // blocks in a loop the compiler vectorizes (two divisions in a chain per block would bound
+  // the quantizer otherwise).
+  static void quantize_row(const float* x, int64_t nbk, int8_t* q, float* d) {
+    constexpr int CH = 64;
+    alignas(64) float amax[CH], inv[CH];
+    for (int64_t b0 = 0; b0 < nbk; b0 += CH) {
+      const int nb = int(std::min<int64_t>(CH, nbk - b0));
+      P::block_absmax(x + b0 * kQ8Block, nb, amax);
+      for (int i = 0; i < nb; i++) {
+        const float di = amax[i] / 127.0f;
+        d[b0 + i] = di;
+        inv[i] = di > 0.0f ? 1.0f / di : 0.0f;
+      }
+      P::quantize_blocks(x + b0 * kQ8Block, nb, inv, q + b0 * kQ8Block);
+    }
+  }
+
   // y = epilogue(x W^T + b): quantize x into scratch, then the panel GEMM.
   static void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                      float* y, int64_t ldy, Epilogue ep, void* scratch) {
@@ -168,7 +189,7 @@ struct Q8Gemm {
     {
       int64_t lo, hi;
       split_range(M, team_id(), team_size(), 1, &lo, &hi);
-      for (int64_t m = lo; m < hi; m++) P::quantize_row(x + m * ldx, K, qa.q + m * qa.Kp, qa.d + m * nbk);
+      for (int64_t m = lo; m < hi; m++) quantize_row(x + m * ldx, nbk, qa.q + m * qa.Kp, qa.d + m * nbk);
     }
     const BlockQ8_0* w = static_cast<const BlockQ8_0*>(W.data);
     const int64_t np = (N + NR - 1) / NR;

@@ -5,6 +5,7 @@
 
 #include <immintrin.h>
 
+#include <algorithm>
 #include <cstdint>
 #include <cstring>
 
@@ -18,13 +19,6 @@ inline int32_t load_i32(const int8_t* p) {
   int32_t v;
   std::memcpy(&v, p, 4);
   return v;
-}
-
-// Scalar part of the quantizer shared by the policies: d and 1/d of one block.
-inline float q8_block_scale(float amax, float* id) {
-  const float d = amax / 127.0f;
-  *id = d > 0.0f ? 1.0f / d : 0.0f;
-  return d;
 }
 
 #if defined(__AVX512F__) && defined(__AVX512VNNI__)
@@ -61,50 +55,74 @@ struct Q8Avx512Vnni {
       s = _mm256_dpbusd_epi32(s, ones, _mm256_load_si256(reinterpret_cast<const __m256i*>(dst + g * ldd)));
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(colsum), _mm256_slli_epi32(_mm256_sub_epi32(_mm256_setzero_si256(), s), 7));
   }
-  static void quantize_row(const float* x, int64_t K, int8_t* q, float* d) {
-    const __m512 half = _mm512_set1_ps(0.5f);
-    const __m512i off = _mm512_set1_epi32(128);
-    for (int64_t b = 0; b < K / 32; b++) {
-      const __m512 v0 = _mm512_loadu_ps(x + 32 * b), v1 = _mm512_loadu_ps(x + 32 * b + 16);
-      const float amax = _mm512_reduce_max_ps(_mm512_max_ps(_mm512_abs_ps(v0), _mm512_abs_ps(v1)));
-      float id;
-      d[b] = q8_block_scale(amax, &id);
-      const __m512 vid = _mm512_set1_ps(id);
-      __m512 t[2] = {_mm512_mul_ps(v0, vid), _mm512_mul_ps(v1, vid)};
-      for (int h = 0; h < 2; h++) {
-        __m512i r = _mm512_cvttps_epi32(_mm512_add_ps(_mm512_abs_ps(t[h]), half));
-        const __mmask16 neg = _mm512_cmp_ps_mask(t[h], _mm512_setzero_ps(), _CMP_LT_OQ);
-        r = _mm512_mask_sub_epi32(r, neg, _mm512_setzero_si512(), r);
-        _mm_storeu_si128(reinterpret_cast<__m128i*>(q + 32 * b + 16 * h), _mm512_cvtepi32_epi8(_mm512_add_epi32(r, off)));
+  // max |x| of 16 blocks of 32 floats (the first n; the rest read as 0), reduced together:
+  // four levels of shuffles for the 16 instead of a full horizontal reduction each.
+  static __m512 absmax16(const float* x, int n) {
+    __m512 m[16];
+    for (int i = 0; i < 16; i++)
+      m[i] = i < n ? _mm512_max_ps(_mm512_abs_ps(_mm512_loadu_ps(x + 32 * i)),
+                                   _mm512_abs_ps(_mm512_loadu_ps(x + 32 * i + 16)))
+                   : _mm512_setzero_ps();
+    for (int i = 0; i < 8; i++)  // 128-bit quarters: [a0|a2, a1|a3, b0|b2, b1|b3]
+      m[i] = _mm512_max_ps(_mm512_shuffle_f32x4(m[2 * i], m[2 * i + 1], 0x44),
+                           _mm512_shuffle_f32x4(m[2 * i], m[2 * i + 1], 0xee));
+    for (int i = 0; i < 4; i++)  // quarter j: 4 partial maxima of block 4i + j
+      m[i] = _mm512_max_ps(_mm512_shuffle_f32x4(m[2 * i], m[2 * i + 1], 0x88),
+                           _mm512_shuffle_f32x4(m[2 * i], m[2 * i + 1], 0xdd));
+    for (int i = 0; i < 2; i++)  // quarter j: 2 partials of blocks 8i + j, then 8i + 4 + j
+      m[i] = _mm512_max_ps(_mm512_shuffle_ps(m[2 * i], m[2 * i + 1], 0x44),
+                           _mm512_shuffle_ps(m[2 * i], m[2 * i + 1], 0xee));
+    // element 4j + k: block 4k + j
+    const __m512 r = _mm512_max_ps(_mm512_shuffle_ps(m[0], m[1], 0x88), _mm512_shuffle_ps(m[0], m[1], 0xdd));
+    return _mm512_permutexvar_ps(_mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15), r);
+  }
+  static void block_absmax(const float* x, int nb, float* amax) {
+    for (int b = 0; b < nb; b += 16) {
+      const int n = std::min(16, nb - b);
+      _mm512_mask_storeu_ps(amax + b, __mmask16((1u << n) - 1), absmax16(x + 32 * b, n));
+    }
+  }
+  // q + 128 (u8) of each block with inv[b] = 1 / d: trunc(t + 0.5 with the sign of t), t = x / d,
+  // which is the scalar rule trunc(|t| + 0.5) * sign(t) (rounding is symmetric).
+  static void quantize_blocks(const float* x, int nb, const float* inv, int8_t* q) {
+    const __m512i sign = _mm512_set1_epi32(int32_t(0x80000000u)), half = _mm512_set1_epi32(0x3f000000);
+    for (int b = 0; b < nb; b++) {
+      const __m512 vid = _mm512_set1_ps(inv[b]);
+      __m128i h[2];
+      for (int k = 0; k < 2; k++) {
+        const __m512 t = _mm512_mul_ps(_mm512_loadu_ps(x + 32 * b + 16 * k), vid);
+        const __m512i r = _mm512_ternarylogic_epi32(_mm512_castps_si512(t), sign, half, 0xea);  // (t & sign) | 0.5
+        h[k] = _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(_mm512_add_ps(t, _mm512_castsi512_ps(r))));
       }
+      const __m256i qb = _mm256_inserti128_si256(_mm256_castsi128_si256(h[0]), h[1], 1);
+      _mm256_storeu_si256(reinterpret_cast<__m256i*>(q + 32 * b), _mm256_xor_si256(qb, _mm256_set1_epi8(char(0x80))));
     }
   }
 };
 #endif
 
 #if defined(__AVX2__)
-// Shared AVX2 quantizer: 32 floats -> 32 int8 (OFFSET: q + 128 as u8).
+// Shared AVX2 quantizer pieces (see Q8Gemm::quantize_row): max |x| per block of 32 floats, and
+// 32 floats -> 32 int8 with inv = 1 / d (OFFSET: q + 128 as u8).
+inline void q8_block_absmax_avx2(const float* x, int nb, float* amax) {
+  const __m256 sign = _mm256_set1_ps(-0.0f);
+  for (int b = 0; b < nb; b++) {
+    __m256 m = _mm256_andnot_ps(sign, _mm256_loadu_ps(x + 32 * b));
+    for (int i = 1; i < 4; i++) m = _mm256_max_ps(m, _mm256_andnot_ps(sign, _mm256_loadu_ps(x + 32 * b + 8 * i)));
+    amax[b] = x86::hmax8(m);
+  }
+}
+
 template <bool OFFSET>
-inline void q8_quantize_row_avx2(const float* x, int64_t K, int8_t* q, float* d) {
+inline void q8_quantize_blocks_avx2(const float* x, int nb, const float* inv, int8_t* q) {
   const __m256 half = _mm256_set1_ps(0.5f), sign = _mm256_set1_ps(-0.0f);
-  for (int64_t b = 0; b < K / 32; b++) {
-    __m256 v[4], a[4];
-    for (int i = 0; i < 4; i++) {
-      v[i] = _mm256_loadu_ps(x + 32 * b + 8 * i);
-      a[i] = _mm256_andnot_ps(sign, v[i]);
-    }
-    __m256 m = _mm256_max_ps(_mm256_max_ps(a[0], a[1]), _mm256_max_ps(a[2], a[3]));
-    __m128 m4 = _mm_max_ps(_mm256_castps256_ps128(m), _mm256_extractf128_ps(m, 1));
-    m4 = _mm_max_ps(m4, _mm_movehl_ps(m4, m4));
-    m4 = _mm_max_ss(m4, _mm_shuffle_ps(m4, m4, 1));
-    float id;
-    d[b] = q8_block_scale(_mm_cvtss_f32(m4), &id);
-    const __m256 vid = _mm256_set1_ps(id);
+  for (int b = 0; b < nb; b++) {
+    const __m256 vid = _mm256_set1_ps(inv[b]);
     __m256i r[4];
     for (int i = 0; i < 4; i++) {
-      const __m256 t = _mm256_mul_ps(v[i], vid);
-      __m256i u = _mm256_cvttps_epi32(_mm256_add_ps(_mm256_andnot_ps(sign, t), half));
-      u = _mm256_sign_epi32(u, _mm256_castps_si256(_mm256_or_ps(t, _mm256_set1_ps(1.0f))));  // sign of t (+0 -> +)
+      const __m256 t = _mm256_mul_ps(_mm256_loadu_ps(x + 32 * b + 8 * i), vid);
+      // trunc(t + 0.5 with the sign of t) = trunc(|t| + 0.5) * sign(t), the scalar rule
+      const __m256i u = _mm256_cvttps_epi32(_mm256_add_ps(t, _mm256_or_ps(_mm256_and_ps(t, sign), half)));
       r[i] = OFFSET ? _mm256_add_epi32(u, _mm256_set1_epi32(128)) : u;
     }
     const __m256i p01 = _mm256_packs_epi32(r[0], r[1]), p23 = _mm256_packs_epi32(r[2], r[3]);
@@ -153,7 +171,8 @@ struct Q8AvxVnni : Q8Avx2Common {
       s = _mm256_dpbusd_avx_epi32(s, ones, _mm256_load_si256(reinterpret_cast<const __m256i*>(dst + g * ldd)));
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(colsum), _mm256_slli_epi32(_mm256_sub_epi32(_mm256_setzero_si256(), s), 7));
   }
-  static void quantize_row(const float* x, int64_t K, int8_t* q, float* d) { q8_quantize_row_avx2<true>(x, K, q, d); }
+  static void block_absmax(const float* x, int nb, float* amax) { q8_block_absmax_avx2(x, nb, amax); }
+  static void quantize_blocks(const float* x, int nb, const float* inv, int8_t* q) { q8_quantize_blocks_avx2<true>(x, nb, inv, q); }
 };
 #endif
 
@@ -171,7 +190,8 @@ struct Q8Avx2Madd : Q8Avx2Common {
     x86::transpose8_f32_rows(reinterpret_cast<const float* const*>(src), reinterpret_cast<float*>(dst), ldd);
     for (int t = 0; t < 8; t++) colsum[t] = 0;
   }
-  static void quantize_row(const float* x, int64_t K, int8_t* q, float* d) { q8_quantize_row_avx2<false>(x, K, q, d); }
+  static void block_absmax(const float* x, int nb, float* amax) { q8_block_absmax_avx2(x, nb, amax); }
+  static void quantize_blocks(const float* x, int nb, const float* inv, int8_t* q) { q8_quantize_blocks_avx2<false>(x, nb, inv, q); }
 };
 #endif
 

@@ -255,6 +255,54 @@ TEST_CASE("linear: Q8_0 weights, int8 path exact on representable inputs, every 
   });
 }
 
+TEST_CASE("linear: Q8_0 int8 path quantizes the activations exactly as the scalar rule, every variant") {
+  // Weight row n is the unit vector e_n (one 1 in block n / 32, scale 1), so y[m][n] is
+  // q[m][n] * d[m][n / 32] rounded once: the vector quantizers must reproduce
+  // q8_quantize_rows_generic's q and d bit for bit. 67 blocks: more than one chunk of scales,
+  // and a partial group of 16 blocks.
+  const int M = 3, K = 67 * 32, N = K;
+  std::vector<float> x(size_t(M) * K);
+  std::mt19937 rng(5);
+  std::normal_distribution<float> nd(0.0f, 1.0f);
+  for (int m = 0; m < M; m++)
+    for (int b = 0; b < K / 32; b++) {
+      float* xb = x.data() + size_t(m) * K + 32 * b;
+      const int kind = (b + m) % 6;
+      for (int j = 0; j < 32; j++) {
+        switch (kind) {
+          case 0: xb[j] = 0.0f; break;                                   // all zero: d = 0
+          case 1: xb[j] = j == 3 ? 127.0f : float(j % 9) - 4.5f; break;  // x / d = k + 0.5
+          case 2: xb[j] = j % 2 ? -0.0f : (j == 0 ? -1e-30f : 0.0f); break;
+          case 3: xb[j] = nd(rng) * 1e3f; break;
+          case 4: xb[j] = nd(rng) * 1e-3f; break;
+          default: xb[j] = j == 7 ? 1e6f : nd(rng); break;
+        }
+      }
+    }
+  std::vector<k::BlockQ8_0> wq(size_t(N) * K / 32);
+  for (int n = 0; n < N; n++)
+    for (int b = 0; b < K / 32; b++) {
+      k::BlockQ8_0& blk = wq[size_t(n) * (K / 32) + b];
+      blk.d = k::fp32_to_fp16_bits(1.0f);
+      for (int j = 0; j < 32; j++) blk.qs[j] = int8_t(32 * b + j == n ? 1 : 0);
+    }
+  const k::Matrix W{k::WeightType::q8_0, wq.data(), N, K};
+  std::vector<unsigned char> ref_scratch(k::linear_scratch_bytes(M, W));
+  const k::Q8Act qa = k::q8_act_view(ref_scratch.data(), M, K);
+  k::q8_quantize_rows_generic(x.data(), M, K, K, qa);
+  for_each_isa([&] {
+    std::vector<unsigned char> scratch(k::linear_scratch_bytes(M, W));
+    std::vector<float> y(size_t(M) * N);
+    k::linear(x.data(), M, K, W, nullptr, y.data(), N, k::Epilogue::none, scratch.data());
+    for (int m = 0; m < M; m++)
+      for (int n = 0; n < N; n++) {
+        CAPTURE(m); CAPTURE(n);
+        const float want = float(qa.q[size_t(m) * qa.Kp + n]) * qa.d[size_t(m) * (K / 32) + n / 32];
+        REQUIRE(y[size_t(m) * N + n] == want);
+      }
+  });
+}
+
 TEST_CASE("linear: Q8_0 weights on random activations, with and without scratch, every variant") {
   struct S { int M, K, N; };
   for_each_isa([&] {

@@ -88,6 +88,7 @@ struct Q8NeonCommon {
   using VF = float32x4_t;
   static constexpr int LANES = 4, TG = 4;
   static constexpr bool OFFSET = false;
+  static constexpr int32_t CVT_BIAS = 0;
   static VF zerof() { return vdupq_n_f32(0.0f); }
   static VF loadf(const float* p) { return vld1q_f32(p); }
   static void storef(float* p, VF v) { vst1q_f32(p, v); }

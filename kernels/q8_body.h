@@ -10,9 +10,11 @@
 //                      in Q8 blocks of 32
 //   OFFSET             activations stored as q + 128 (u8 x s8 instructions); the panel then
 //                      carries -128 * sum(w) per block and column to undo it
+//   CVT_BIAS           (OFFSET only, else 0) added to the int32 accumulators' start value so
+//                      that tofloat() can be a float subtraction instead of a conversion
 //   block_absmax(x, nb, amax)           max |x| of each block of 32 floats
 //   quantize_blocks(x, nb, inv, q)      blocks to int8 with inv = 1 / d (q + 128 if OFFSET)
-//   pack_groups(src[rows], bq, ...)     see pack() below
+//   TG, transpose_groups(src[TG], ...)  TG columns of a block into the panel, see pack()
 //   zero(), load(p), bcast(p), prep(a), dot(acc, prepped, b), tofloat(acc), ...
 //
 // Included by an isa_*.cpp after simd_body.h; internal linkage like the f32 body.
@@ -47,81 +49,105 @@ struct Q8Gemm {
   static constexpr int MR = P::MR, NRV = P::NRV, L = P::LANES, NR = NRV * L, KCB = P::KCB;
   using VI = typename P::VI;
   using VF = typename P::VF;
+  static_assert(P::OFFSET || P::CVT_BIAS == 0, "the start values live in the OFFSET panel");
 
-  // Panel for columns n0..n0+nc and Q8 blocks b0..b0+nb:
+  // Panel for columns n0..n0+nc and Q8 blocks b0..b0+nb (columns from nc up to the next
+  // multiple of L are zero; the panel's row stride stays NR):
   //   bq[(bb * 8 + g) * NR + j] = bytes 4g..4g+3 of block b0+bb of row n0+j (int32 lanes)
-  //   bd[bb * NR + j] = that block's scale; bs[bb * NR + j] = -128 * sum of its bytes (OFFSET)
+  //   bd[bb * NR + j] = that block's scale
+  //   bs[bb * NR + j] = the int32 accumulators' start value (OFFSET only): -128 * sum of the
+  //                     block's bytes, plus the policy's CVT_BIAS
   static void pack(const BlockQ8_0* w, int64_t nbk, int64_t n0, int nc, int64_t b0, int nb,
                    int32_t* bq, float* bd, int32_t* bs) {
-    for (int bb = 0; bb < nb; bb++) {
-      alignas(64) uint16_t dh[NR];
-      for (int j = 0; j < NR; j++) dh[j] = j < nc ? w[(n0 + j) * nbk + b0 + bb].d : uint16_t(0);
-      P::cvt_f16(dh, NR, bd + bb * NR);
-      int j = 0;
-      if (nc == NR) {
-        for (; j < NR; j += P::TG) {
-          const uint8_t* src[P::TG];
-          for (int t = 0; t < P::TG; t++)
-            src[t] = reinterpret_cast<const uint8_t*>(w[(n0 + j + t) * nbk + b0 + bb].qs);
-          P::transpose_groups(src, bq + int64_t(bb) * 8 * NR + j, NR, bs + bb * NR + j);
+    const int ncp = (nc + L - 1) / L * L;
+    alignas(64) uint16_t dh[KCB * NR];  // the scales as stored (fp16), converted at the end
+    int j = 0;
+    // Groups of TG rows, each read front to back: a few sequential streams at a time, which
+    // the hardware prefetchers follow (one block of every row of the panel in turn is not).
+    for (; j + P::TG <= nc; j += P::TG) {
+      const BlockQ8_0* rows = w + (n0 + j) * nbk + b0;
+      for (int bb = 0; bb < nb; bb++) {
+        const uint8_t* src[P::TG];
+        for (int t = 0; t < P::TG; t++) {
+          src[t] = reinterpret_cast<const uint8_t*>(rows[t * nbk + bb].qs);
+          dh[bb * NR + j + t] = rows[t * nbk + bb].d;
         }
+        P::transpose_groups(src, bq + int64_t(bb) * 8 * NR + j, NR, bs + bb * NR + j);
       }
-      for (; j < NR; j++) {
+    }
+    // The last rows (fewer than TG), then zero columns up to a whole vector.
+    for (; j < ncp; j++) {
+      for (int bb = 0; bb < nb; bb++) {
+        const BlockQ8_0* blk = j < nc ? w + (n0 + j) * nbk + b0 + bb : nullptr;
         int32_t sum = 0;
         for (int g = 0; g < 8; g++) {
           int32_t v = 0;
-          if (j < nc) std::memcpy(&v, w[(n0 + j) * nbk + b0 + bb].qs + 4 * g, 4);
+          if (blk) {
+            std::memcpy(&v, blk->qs + 4 * g, 4);
+            for (int i = 0; i < 4; i++) sum += blk->qs[4 * g + i];
+          }
           bq[(int64_t(bb) * 8 + g) * NR + j] = v;
-          if (j < nc)
-            for (int i = 0; i < 4; i++) sum += w[(n0 + j) * nbk + b0 + bb].qs[4 * g + i];
         }
+        dh[bb * NR + j] = blk ? blk->d : uint16_t(0);
         bs[bb * NR + j] = -128 * sum;
       }
     }
+    for (int bb = 0; bb < nb; bb++) {
+      P::cvt_f16(dh + bb * NR, ncp, bd + bb * NR);
+      if constexpr (P::CVT_BIAS != 0)
+        for (j = 0; j < ncp; j++) bs[bb * NR + j] += P::CVT_BIAS;
+    }
   }
 
-  template <int R>
-  static void ukernel(int nb, const int8_t* aq, int64_t ldq, const float* ad, int64_t ldd,
-                      const int32_t* bq, const float* bd, const int32_t* bs, float* c, int64_t ldc,
-                      bool load) {
-    VF acc[R][NRV];
+  // C[R][V * L] (+)= the tile's dot products over nb blocks: V <= NRV vectors of the panel, so
+  // a narrow panel at the end of a thread's columns costs only the vectors it has. Inlined into
+  // the tile loop: as a call it runs a few percent slower.
+  template <int R, int V>
+  __attribute__((always_inline)) static inline void ukernel(
+      int nb, const int8_t* aq, int64_t ldq, const float* ad, int64_t ldd, const int32_t* bq,
+      const float* bd, const int32_t* bs, float* c, int64_t ldc, bool load) {
+    VF acc[R][V];
     for (int r = 0; r < R; r++)
-      for (int v = 0; v < NRV; v++) acc[r][v] = load ? P::loadf(c + r * ldc + v * L) : P::zerof();
+      for (int v = 0; v < V; v++) acc[r][v] = load ? P::loadf(c + r * ldc + v * L) : P::zerof();
     for (int bb = 0; bb < nb; bb++) {
-      VI s[R][NRV];
-      for (int v = 0; v < NRV; v++) {
+      VI s[R][V];
+      for (int v = 0; v < V; v++) {
         const VI init = P::OFFSET ? P::load(bs + bb * NR + v * L) : P::zero();
         for (int r = 0; r < R; r++) s[r][v] = init;
       }
       const int32_t* bqb = bq + int64_t(bb) * 8 * NR;
       const int8_t* ab = aq + bb * kQ8Block;
       for (int g = 0; g < 8; g++) {
-        typename P::VB b[NRV];
-        for (int v = 0; v < NRV; v++) b[v] = P::loadb(bqb + g * NR + v * L);
+        typename P::VB b[V];
+        for (int v = 0; v < V; v++) b[v] = P::loadb(bqb + g * NR + v * L);
         for (int r = 0; r < R; r++) {
           const auto a = P::prep(P::bcast(ab + r * ldq + 4 * g));
-          for (int v = 0; v < NRV; v++) s[r][v] = P::dot(s[r][v], a, b[v]);
+          for (int v = 0; v < V; v++) s[r][v] = P::dot(s[r][v], a, b[v]);
         }
       }
       VF da[R];
       for (int r = 0; r < R; r++) da[r] = P::set1f(ad[r * ldd + bb]);
-      for (int v = 0; v < NRV; v++) {
+      for (int v = 0; v < V; v++) {
         const VF dw = P::loadf(bd + bb * NR + v * L);
         for (int r = 0; r < R; r++) acc[r][v] = P::fmaf(P::tofloat(s[r][v]), P::mulf(dw, da[r]), acc[r][v]);
       }
     }
     for (int r = 0; r < R; r++)
-      for (int v = 0; v < NRV; v++) P::storef(c + r * ldc + v * L, acc[r][v]);
+      for (int v = 0; v < V; v++) P::storef(c + r * ldc + v * L, acc[r][v]);
   }
 
-  template <int R>
-  static void ukernel_upto(int rows, int nb, const int8_t* aq, int64_t ldq, const float* ad,
+  // ukernel<rows, nv> through templates: R = rows <= MR, V = nv <= NRV.
+  template <int R, int V>
+  static void ukernel_upto(int rows, int nv, int nb, const int8_t* aq, int64_t ldq, const float* ad,
                            int64_t ldd, const int32_t* bq, const float* bd, const int32_t* bs,
                            float* c, int64_t ldc, bool load) {
-    if constexpr (R > 1) {
-      if (rows < R) return ukernel_upto<R - 1>(rows, nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load);
+    if constexpr (V > 1) {
+      if (nv < V) return ukernel_upto<R, V - 1>(rows, nv, nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load);
     }
-    ukernel<R>(nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load);
+    if constexpr (R > 1) {
+      if (rows < R) return ukernel_upto<R - 1, V>(rows, nv, nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load);
+    }
+    ukernel<R, V>(nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load);
   }
 
   // Register-resident loop of the policy's dot-product instruction: GOP/s (2 per int8 MAC).
@@ -177,7 +203,8 @@ struct Q8Gemm {
     }
   }
 
-  // y = epilogue(x W^T + b): quantize x into scratch, then the panel GEMM.
+  // y = epilogue(x W^T + b): quantize x into scratch, then the panel GEMM, in one parallel
+  // region (the team quantizes its rows, waits, then multiplies).
   static void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                      float* y, int64_t ldy, Epilogue ep, void* scratch) {
     const EpiFn epi{bias, ep == Epilogue::gelu};
@@ -185,12 +212,6 @@ struct Q8Gemm {
     if (K % kQ8Block != 0) return linear_generic(x, M, ldx, W, bias, y, ldy, ep, scratch);
     const Q8Act qa = q8_act_view(scratch, M, K);
     const int64_t nbk = K / kQ8Block;
-#pragma omp parallel num_threads(threads_for(double(M) * K * 8))
-    {
-      int64_t lo, hi;
-      split_range(M, team_id(), team_size(), 1, &lo, &hi);
-      for (int64_t m = lo; m < hi; m++) quantize_row(x + m * ldx, nbk, qa.q + m * qa.Kp, qa.d + m * nbk);
-    }
     const BlockQ8_0* w = static_cast<const BlockQ8_0*>(W.data);
     const int64_t np = (N + NR - 1) / NR;
     const int nkb = int((nbk + KCB - 1) / KCB);
@@ -198,11 +219,19 @@ struct Q8Gemm {
 #pragma omp parallel num_threads(threads_for(double(M) * N * K / 4))
     {
       const int t = team_id(), nt = team_size();
+      {
+        int64_t lo, hi;
+        split_range(M, t, nt, 1, &lo, &hi);
+        for (int64_t m = lo; m < hi; m++) quantize_row(x + m * ldx, nbk, qa.q + m * qa.Kp, qa.d + m * nbk);
+      }
+#pragma omp barrier
+      // Threads split the columns in whole vectors (balanced even when N is not a multiple of
+      // the panel width), or the rows as well when there are fewer panels than threads.
       const int tn = int(std::min<int64_t>(nt, np));
       const int tm = std::max(1, nt / tn);
-      int64_t p_lo = 0, p_hi = 0, m_lo = 0, m_hi = 0;
+      int64_t n_lo = 0, n_hi = 0, m_lo = 0, m_hi = 0;
       if (t < tn * tm) {
-        split_range(np, t % tn, tn, 1, &p_lo, &p_hi);
+        split_range(N, t % tn, tn, L, &n_lo, &n_hi);
         split_range(M, t / tn, tm, MR, &m_lo, &m_hi);
       }
       alignas(64) int32_t bq[KCB * 8 * NR];
@@ -213,21 +242,21 @@ struct Q8Gemm {
         const int64_t b0 = int64_t(kb) * kcb;
         const int nb = int(std::min<int64_t>(kcb, nbk - b0));
         const bool load = kb > 0 || ep == Epilogue::residual, last = kb == nkb - 1;
-        for (int64_t p = p_lo; p < p_hi; p++) {
-          const int64_t n0 = p * NR;
-          const int nc = int(std::min<int64_t>(NR, N - n0));
+        for (int64_t n0 = n_lo; n0 < n_hi; n0 += NR) {
+          const int nc = int(std::min<int64_t>(NR, n_hi - n0));
+          const int nv = (nc + L - 1) / L;
           pack(w, nbk, n0, nc, b0, nb, bq, bd, bs);
           for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR) {
             const int rows = int(std::min<int64_t>(MR, m_hi - m0));
             const int8_t* aq = qa.q + m0 * qa.Kp + b0 * kQ8Block;
             const float* ad = qa.d + m0 * nbk + b0;
             float* ct = y + m0 * ldy + n0;
-            if (nc == NR) {
-              ukernel_upto<MR>(rows, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, ct, ldy, load);
-            } else {
+            if (nc == nv * L) {
+              ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, ct, ldy, load);
+            } else {  // the last columns of N, not a whole vector
               if (load)
                 for (int r = 0; r < rows; r++) std::memcpy(tmp + r * NR, ct + r * ldy, sizeof(float) * nc);
-              ukernel_upto<MR>(rows, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, tmp, NR, load);
+              ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, tmp, NR, load);
               for (int r = 0; r < rows; r++) std::memcpy(ct + r * ldy, tmp + r * NR, sizeof(float) * nc);
             }
             if (last) epi(ct, ldy, rows, nc, m0, n0);

@@ -21,21 +21,30 @@ inline int32_t load_i32(const int8_t* p) {
   return v;
 }
 
+// int32 accumulators of the VNNI policies start at the bit pattern of 1.5 * 2^23 (CVT_BIAS): a
+// block's sum s has |s| <= 32 * 127 * 128 < 2^22, so the accumulator then holds the bits of the
+// float 1.5 * 2^23 + s, and one subtraction gives float(s) exactly. The subtraction runs on
+// the FP adders; the conversion (vcvtdq2ps) competes with vpdpbusd for its ports (Zen 5, zmm:
+// 3-7% faster this way).
+constexpr int32_t kQ8CvtBias = 0x4B400000;
+constexpr float kQ8CvtBiasF = 12582912.0f;  // 1.5 * 2^23
+
 #if defined(__AVX512F__) && defined(__AVX512VNNI__)
-// int8_q8_4x48_avx512vnni: u8 (q + 128) activations x s8 weights, 4 rows x 48 columns.
+// int8_q8_6x32_avx512vnni: u8 (q + 128) activations x s8 weights, 6 rows x 32 columns.
 struct Q8Avx512Vnni {
   using VI = __m512i;
   using VB = __m512i;
   using VF = __m512;
-  static constexpr int LANES = 16, MR = 4, NRV = 3, KCB = 32, TG = 8;
+  static constexpr int LANES = 16, MR = 6, NRV = 2, KCB = 128, TG = 8;
   static constexpr bool OFFSET = true;
+  static constexpr int32_t CVT_BIAS = kQ8CvtBias;
   static VI zero() { return _mm512_setzero_si512(); }
   static VI load(const int32_t* p) { return _mm512_load_si512(p); }
   static VB loadb(const int32_t* p) { return _mm512_load_si512(p); }
   static VI bcast(const int8_t* p) { return _mm512_set1_epi32(load_i32(p)); }
   static VI prep(VI a) { return a; }
   static VI dot(VI acc, VI a, VI b) { return _mm512_dpbusd_epi32(acc, a, b); }
-  static VF tofloat(VI s) { return _mm512_cvtepi32_ps(s); }
+  static VF tofloat(VI s) { return _mm512_sub_ps(_mm512_castsi512_ps(s), _mm512_set1_ps(kQ8CvtBiasF)); }
   static VF zerof() { return _mm512_setzero_ps(); }
   static VF loadf(const float* p) { return _mm512_loadu_ps(p); }
   static void storef(float* p, VF v) { _mm512_storeu_ps(p, v); }
@@ -159,8 +168,10 @@ struct Q8Avx2Common {
 #if defined(__AVXVNNI__)
 // int8_q8_6x16_avxvnni: u8 (q + 128) x s8 with ymm vpdpbusd.
 struct Q8AvxVnni : Q8Avx2Common {
-  static constexpr int MR = 6, NRV = 2, KCB = 32;
+  static constexpr int MR = 6, NRV = 2, KCB = 128;
   static constexpr bool OFFSET = true;
+  static constexpr int32_t CVT_BIAS = kQ8CvtBias;
+  static VF tofloat(VI s) { return _mm256_sub_ps(_mm256_castsi256_ps(s), _mm256_set1_ps(kQ8CvtBiasF)); }
   static VI prep(VI a) { return a; }
   static VI dot(VI acc, VI a, VI b) { return _mm256_dpbusd_avx_epi32(acc, a, b); }
   static void transpose_groups(const uint8_t* const* src, int32_t* dst, int ldd, int32_t* colsum) {
@@ -180,6 +191,7 @@ struct Q8AvxVnni : Q8Avx2Common {
 struct Q8Avx2Madd : Q8Avx2Common {
   static constexpr int MR = 4, NRV = 2, KCB = 32;
   static constexpr bool OFFSET = false;
+  static constexpr int32_t CVT_BIAS = 0;
   struct Prepped { __m256i abs, sgn; };
   static Prepped prep(VI a) { return {_mm256_abs_epi8(a), a}; }
   static VI dot(VI acc, const Prepped& a, VI b) {

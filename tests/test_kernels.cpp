@@ -303,10 +303,38 @@ TEST_CASE("linear: Q8_0 int8 path quantizes the activations exactly as the scala
   });
 }
 
+TEST_CASE("linear: Q8_0 int8 path gives the same bits on any thread count, every variant") {
+  // Every output comes from one tile whatever the split of columns and rows over threads.
+  struct S { int M, K, N; };
+  for_each_isa([&] {
+    for (S s : {S{37, 4160, 81}, S{200, 256, 48}, S{5, 96, 1000}}) {
+      CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
+      const auto x = randn(size_t(s.M) * s.K, 31u + s.N);
+      auto w = randn(size_t(s.N) * s.K, 32u + s.N);
+      const auto wq = quantize_weights(w);
+      const auto b = randn(size_t(s.N), 33);
+      const k::Matrix W{k::WeightType::q8_0, wq.data(), s.N, s.K};
+      std::vector<unsigned char> scratch(k::linear_scratch_bytes(s.M, W));
+      const int before = k::max_threads();
+      std::vector<float> y1;
+      for (int t : {1, 2, 3}) {
+        CAPTURE(t);
+        k::set_threads(t);
+        std::vector<float> y(size_t(s.M) * s.N);
+        k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N, k::Epilogue::gelu, scratch.data());
+        if (y1.empty()) y1 = y;
+        CHECK(std::memcmp(y.data(), y1.data(), y.size() * sizeof(float)) == 0);
+      }
+      k::set_threads(before);
+    }
+  });
+}
+
 TEST_CASE("linear: Q8_0 weights on random activations, with and without scratch, every variant") {
   struct S { int M, K, N; };
   for_each_isa([&] {
-    for (S s : {S{1, 64, 5}, S{4, 96, 17}, S{7, 1088, 33}, S{33, 256, 65}}) {
+    // K = 4160: more than one K block on every variant (the partial sums go through y).
+    for (S s : {S{1, 64, 5}, S{4, 96, 17}, S{7, 1088, 33}, S{33, 256, 65}, S{9, 4160, 40}}) {
       CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
       const int ldx = s.K + 8;
       const auto x = randn(size_t(s.M) * ldx, 21u + s.M);

@@ -19,10 +19,15 @@ namespace {
 // ---------------------------------------------------------------------------------------------
 // Thin op wrappers: skip all work in plan mode.
 
+// Q8_0 weights take the int8 path with its activation scratch from the arena (f32 and f16
+// weights need none: linear_scratch_bytes is 0).
 void linear(Ctx& c, const float* x, int64_t M, int64_t ldx, const LinearW& W, float* y,
             int64_t ldy, k::Epilogue ep = k::Epilogue::none) {
+  ArenaScope scope(c.arena);
+  const size_t scratch_bytes = k::linear_scratch_bytes(M, W.w);
+  void* scratch = scratch_bytes ? c.alloc((scratch_bytes + 3) / 4) : nullptr;
   if (c.plan()) return;
-  k::linear(x, M, ldx, W.w, W.b, y, ldy, ep);
+  k::linear(x, M, ldx, W.w, W.b, y, ldy, ep, scratch);
 }
 
 void layernorm(Ctx& c, const float* x, int64_t rows, int64_t C, const NormW& n, float* y,

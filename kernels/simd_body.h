@@ -127,41 +127,43 @@ struct Body {
   // ---- GEMM micro-kernel: C[R][NR] (+)= A[R][kc] * Bp[kc][NR] ------------------------------
 
   // ACOL: A is column-major (A[r][k] at a[k * lda + r]), as conv_transpose's weights are.
-  template <int R, bool ACOL = false>
+  // NV <= NRV: only the panel's first NV vectors (a narrow panel at the end of a thread's
+  // columns).
+  template <int R, bool ACOL = false, int NV = NRV>
   static void ukernel(int kc, const float* a, int64_t lda, const float* bp, float* c, int64_t ldc,
                       bool load) {
-    V acc[R][NRV];
+    V acc[R][NV];
     if (load) {
       for (int r = 0; r < R; r++)
-        for (int v = 0; v < NRV; v++) acc[r][v] = V::load_unaligned(c + r * ldc + v * W);
+        for (int v = 0; v < NV; v++) acc[r][v] = V::load_unaligned(c + r * ldc + v * W);
     } else {
       for (int r = 0; r < R; r++)
-        for (int v = 0; v < NRV; v++) acc[r][v] = V(0.0f);
+        for (int v = 0; v < NV; v++) acc[r][v] = V(0.0f);
     }
     if constexpr (ACOL) {
       for (int k = 0; k < kc; k++) {
-        V b[NRV];
-        for (int v = 0; v < NRV; v++) b[v] = V::load_aligned(bp + k * NR + v * W);
+        V b[NV];
+        for (int v = 0; v < NV; v++) b[v] = V::load_aligned(bp + k * NR + v * W);
         const float* ak = a + k * lda;
         for (int r = 0; r < R; r++) {
           const V av(ak[r]);
-          for (int v = 0; v < NRV; v++) acc[r][v] = vfma(av, b[v], acc[r][v]);
+          for (int v = 0; v < NV; v++) acc[r][v] = vfma(av, b[v], acc[r][v]);
         }
       }
     } else {
       const float* ar[R];
       for (int r = 0; r < R; r++) ar[r] = a + r * lda;
       for (int k = 0; k < kc; k++) {
-        V b[NRV];
-        for (int v = 0; v < NRV; v++) b[v] = V::load_aligned(bp + k * NR + v * W);
+        V b[NV];
+        for (int v = 0; v < NV; v++) b[v] = V::load_aligned(bp + k * NR + v * W);
         for (int r = 0; r < R; r++) {
           const V av(ar[r][k]);
-          for (int v = 0; v < NRV; v++) acc[r][v] = vfma(av, b[v], acc[r][v]);
+          for (int v = 0; v < NV; v++) acc[r][v] = vfma(av, b[v], acc[r][v]);
         }
       }
     }
     for (int r = 0; r < R; r++)
-      for (int v = 0; v < NRV; v++) acc[r][v].store_unaligned(c + r * ldc + v * W);
+      for (int v = 0; v < NV; v++) acc[r][v].store_unaligned(c + r * ldc + v * W);
   }
 
   template <int R, bool ACOL = false>
@@ -171,6 +173,19 @@ struct Body {
       if (rows < R) return ukernel_upto<R - 1, ACOL>(rows, kc, a, lda, bp, c, ldc, load);
     }
     ukernel<R, ACOL>(kc, a, lda, bp, c, ldc, load);
+  }
+
+  // ukernel<rows, false, nv> through templates (rows <= MR, nv <= NRV).
+  template <int R, int NV = NRV>
+  static void ukernel_upto_nv(int rows, int nv, int kc, const float* a, int64_t lda, const float* bp,
+                              float* c, int64_t ldc, bool load) {
+    if constexpr (NV > 1) {
+      if (nv < NV) return ukernel_upto_nv<R, NV - 1>(rows, nv, kc, a, lda, bp, c, ldc, load);
+    }
+    if constexpr (R > 1) {
+      if (rows < R) return ukernel_upto_nv<R - 1, NV>(rows, nv, kc, a, lda, bp, c, ldc, load);
+    }
+    ukernel<R, false, NV>(kc, a, lda, bp, c, ldc, load);
   }
 
   static void epilogue(float* c, int64_t ldc, int rows, int cols, const Epi& e, int64_t m0,
@@ -218,32 +233,33 @@ struct Body {
 #pragma omp parallel num_threads(threads_for(double(M) * N * K))
     {
       const int t = team_id(), nt = team_size();
-      // Threads split the panels; if there are fewer panels than threads, also the rows.
+      // Threads split the columns in whole vectors (so that e.g. N = 192, three 64-wide panels,
+      // is halved on two threads), and the rows as well if there are fewer panels than threads.
       const int tn = int(std::min<int64_t>(nt, np));
       const int tm = std::max(1, nt / tn);
-      int64_t p_lo = 0, p_hi = 0, m_lo = 0, m_hi = 0;
+      int64_t n_lo = 0, n_hi = 0, m_lo = 0, m_hi = 0;
       if (t < tn * tm) {
-        split_range(np, t % tn, tn, 1, &p_lo, &p_hi);
+        split_range(N, t % tn, tn, W, &n_lo, &n_hi);
         split_range(M, t / tn, tm, MR, &m_lo, &m_hi);
       }
       alignas(64) float bp[KC * NR];
       alignas(64) float tmp[MR * NR];
-      auto step = [&](int kb, int64_t p) {
+      auto step = [&](int kb, int64_t n0) {
         const int64_t k0 = int64_t(kb) * kcb;
         const int kc = int(std::min<int64_t>(kcb, K - k0));
         const bool load = kb > 0 || load_first, last = kb == nkb - 1;
-        const int64_t n0 = p * NR;
-        const int nc = int(std::min<int64_t>(NR, N - n0));
+        const int nc = int(std::min<int64_t>(NR, n_hi - n0));
+        const int nv = (nc + W - 1) / W;
         pack(n0, nc, k0, kc, bp);
         for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR) {
           const int rows = int(std::min<int64_t>(MR, m_hi - m0));
           float* ct = c + m0 * ldc + n0;
-          if (nc == NR) {
-            ukernel_upto<MR>(rows, kc, a + m0 * lda + k0, lda, bp, ct, ldc, load);
-          } else {
+          if (nc == nv * W) {
+            ukernel_upto_nv<MR>(rows, nv, kc, a + m0 * lda + k0, lda, bp, ct, ldc, load);
+          } else {  // the last columns of N, not a whole vector
             if (load)
               for (int r = 0; r < rows; r++) std::memcpy(tmp + r * NR, ct + r * ldc, sizeof(float) * nc);
-            ukernel_upto<MR>(rows, kc, a + m0 * lda + k0, lda, bp, tmp, NR, load);
+            ukernel_upto_nv<MR>(rows, nv, kc, a + m0 * lda + k0, lda, bp, tmp, NR, load);
             for (int r = 0; r < rows; r++) std::memcpy(ct + r * ldc, tmp + r * NR, sizeof(float) * nc);
           }
           if (last) epilogue(ct, ldc, rows, nc, e, m0, n0);
@@ -251,10 +267,10 @@ struct Body {
       };
       if (order == Order::kb_outer) {
         for (int kb = 0; kb < nkb; kb++)
-          for (int64_t p = p_lo; p < p_hi; p++) step(kb, p);
+          for (int64_t n0 = n_lo; n0 < n_hi; n0 += NR) step(kb, n0);
       } else {
-        for (int64_t p = p_lo; p < p_hi; p++)
-          for (int kb = 0; kb < nkb; kb++) step(kb, p);
+        for (int64_t n0 = n_lo; n0 < n_hi; n0 += NR)
+          for (int kb = 0; kb < nkb; kb++) step(kb, n0);
       }
     }
   }

@@ -367,6 +367,36 @@ TEST_CASE("linear: Q8_0 weights on random activations, with and without scratch,
   });
 }
 
+TEST_CASE("linear f32 / f16: the same bits on any thread count, every variant") {
+  // Threads split the columns in whole vectors; each output is computed the same way whatever
+  // the split (narrow panels at the ends of the ranges included).
+  struct S { int M, K, N; };
+  for_each_isa([&] {
+    for (S s : {S{197, 192, 192}, S{37, 300, 70}, S{64, 1200, 1000}, S{6, 40, 17}}) {
+      CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
+      const auto x = randn(size_t(s.M) * s.K, 41u + s.N), w = randn(size_t(s.N) * s.K, 42u + s.N);
+      const auto b = randn(size_t(s.N), 43);
+      std::vector<uint16_t> wh(w.size());
+      for (size_t i = 0; i < w.size(); i++) wh[i] = k::fp32_to_fp16_bits(w[i]);
+      const k::Matrix Ws[2] = {{k::WeightType::f32, w.data(), s.N, s.K}, {k::WeightType::f16, wh.data(), s.N, s.K}};
+      const int before = k::max_threads();
+      for (const k::Matrix& W : Ws) {
+        CAPTURE(int(W.type));
+        std::vector<float> y1;
+        for (int t : {1, 2, 3}) {
+          CAPTURE(t);
+          k::set_threads(t);
+          std::vector<float> y(size_t(s.M) * s.N);
+          k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N, k::Epilogue::gelu);
+          if (y1.empty()) y1 = y;
+          CHECK(std::memcmp(y.data(), y1.data(), y.size() * sizeof(float)) == 0);
+        }
+      }
+      k::set_threads(before);
+    }
+  });
+}
+
 TEST_CASE("linear and attention: bitwise deterministic for a fixed thread count") {
   for_each_isa([&] {
     const int M = 37, K = 300, N = 70;

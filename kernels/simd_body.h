@@ -743,8 +743,11 @@ struct Body {
   // ---- RoPE2D -------------------------------------------------------------------------------
   //
   // Same arithmetic as rope2d_generic, vectorised over the pair index j within each head: the
-  // angles' cos/sin once per row (scalar std::cos/std::sin, as the reference), products and
+  // angles' cos/sin by scalar std::cos/std::sin of p * theta_j as the reference, products and
   // sums unfused, fp16 rounding by the hardware's round-to-nearest-even conversions (exact).
+  // Positions are patch-grid coordinates, so the cos/sin are computed once per distinct p
+  // (a table over [min p, max p]) rather than for every row, when that range is small.
+  static constexpr int kRopeTableRows = 128;
   static void rope2d(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim,
                      const int32_t* pos, float base, float f0, bool fp16_round_io) {
     const int Q = head_dim / 4;
@@ -752,17 +755,45 @@ struct Body {
       return rope2d_generic(x, rows, ldx, n_heads, head_dim, pos, base, f0, fp16_round_io);
     float theta[64];
     for (int j = 0; j < Q; j++) theta[j] = f0 * (1.0f / std::pow(base, float(j) / float(Q)));
+    const int Qp = (Q + 15) / 16 * 16;  // table row stride: 64-byte aligned rows
+    int32_t p_lo = 0, p_hi = -1;
+    if (rows > 0) {
+      p_lo = p_hi = pos[0];
+      for (int64_t i = 0; i < 2 * rows; i++) {
+        p_lo = std::min(p_lo, pos[i]);
+        p_hi = std::max(p_hi, pos[i]);
+      }
+    }
+    const int64_t n_p = int64_t(p_hi) - p_lo + 1;  // table rows; a row has two positions
+    const bool use_table = n_p <= kRopeTableRows && n_p <= 2 * rows;
+    alignas(64) float cos_t[kRopeTableRows * 64], sin_t[kRopeTableRows * 64];
+    if (use_table)
+      for (int32_t p = p_lo; p <= p_hi; p++)
+        for (int j = 0; j < Q; j++) {
+          const float ang = float(p) * theta[j];
+          cos_t[(p - p_lo) * Qp + j] = std::cos(ang);
+          sin_t[(p - p_lo) * Qp + j] = std::sin(ang);
+        }
 #pragma omp parallel for schedule(static) num_threads(threads_for(double(rows) * n_heads * head_dim * 4))
     for (int64_t r = 0; r < rows; r++) {
       float* xr = x + r * ldx;
-      alignas(64) float cs[2][64], sn[2][64];
+      alignas(64) float cs_row[2][64], sn_row[2][64];
+      const float* cs[2];
+      const float* sn[2];
       for (int half = 0; half < 2; half++) {
+        if (use_table) {
+          cs[half] = cos_t + (pos[2 * r + half] - p_lo) * Qp;
+          sn[half] = sin_t + (pos[2 * r + half] - p_lo) * Qp;
+          continue;
+        }
         const float p = float(pos[2 * r + half]);
         for (int j = 0; j < Q; j++) {
           const float ang = p * theta[j];
-          cs[half][j] = std::cos(ang);
-          sn[half][j] = std::sin(ang);
+          cs_row[half][j] = std::cos(ang);
+          sn_row[half][j] = std::sin(ang);
         }
+        cs[half] = cs_row[half];
+        sn[half] = sn_row[half];
       }
       for (int h = 0; h < n_heads; h++) {
         for (int half = 0; half < 2; half++) {

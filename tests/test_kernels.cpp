@@ -575,7 +575,10 @@ TEST_CASE("rope2d: rotate-half pairs, y then x, negative positions, fp16 roundin
     CAPTURE(hd);
     const int heads = 3, rows = 6, ld = heads * hd + 5;
     const auto x0 = randn(size_t(rows) * ld, 41);
-    std::vector<int32_t> pos = {-1, -1, 0, 0, 0, 3, 2, 1, 27, 11, 5, 0};
+    // Few distinct positions (the cos/sin table), then a range too wide for it.
+    for (const std::vector<int32_t>& pos : {std::vector<int32_t>{-1, -1, 0, 0, 0, 3, 2, 1, 3, 1, 2, 0},
+                                            std::vector<int32_t>{-1, -1, 0, 0, 0, 3, 2, 1, 27, 11, 5, 0},
+                                            std::vector<int32_t>{-70, 4, 0, 0, 71, 3, 2, 1, 27, 11, 5, 0}})
     for (int fp16 = 0; fp16 < 2; fp16++) {
       std::vector<float> x = x0, xg = x0;
       k::rope2d(x.data(), rows, ld, heads, hd, pos.data(), 100.0f, 1.0f, fp16 != 0);

@@ -8,8 +8,9 @@
 // input size and run through the stream. Per mode it prints ms/frame (mean / min) for the
 // preprocessing and each stage of FrameOutputs::timing, the achieved GFLOP/s (2 * analytic MACs
 // / step time, frame_macs.h), the CPU utilisation (process CPU time / wall time / threads: it
-// shows when something else had the cores), arena, weight and peak RSS bytes, then the gating
-// cost ratios.
+// shows when something else had the cores; with more than one thread and OpenMP's default
+// spin-waiting that costs far more than the cores taken, and a note says so), arena, weight and
+// peak RSS bytes, then the gating cost ratios.
 // Slow results are only printed: the exit status is non-zero for errors alone.
 #include <sys/resource.h>
 
@@ -84,6 +85,11 @@ bool parse_int(const char* s, int lo, int* v) {
   if (!end || *end || x < lo || x > 1000000) return false;
   *v = int(x);
   return true;
+}
+
+const char* env_or_unset(const char* name) {
+  const char* v = std::getenv(name);
+  return v && *v ? v : "(unset)";
 }
 
 std::string cpu_model() {
@@ -254,6 +260,8 @@ int main(int argc, char** argv) {
   const std::string isa = mut3r::kernels::isa_name();
   std::printf("kernels: %s%s\n", isa.c_str(),
               isa == "generic" ? " (the portable scalar reference, kernels/*_generic.cpp)" : "");
+  std::printf("OpenMP waiting: OMP_WAIT_POLICY=%s GOMP_SPINCOUNT=%s\n", env_or_unset("OMP_WAIT_POLICY"),
+              env_or_unset("GOMP_SPINCOUNT"));
   std::printf("load average at start: %s\n", load_average().c_str());
   check_macs();
 
@@ -417,6 +425,17 @@ int main(int argc, char** argv) {
                 cell(r.total).c_str(), gflops, cpu, gated, double(r.arena) / 1048576.0,
                 double(model.weight_bytes()) / 1048576.0, double(r.rss_kib) / 1024.0);
   }
+
+  // Idle team threads spin at the kernels' barriers (libgomp's default): when another process
+  // holds one of the cores, the running thread spins until its partner gets the core back,
+  // every op. Frames then take many times the one-thread time.
+  double min_cpu = 100.0;
+  for (const ModeResult& r : results)
+    if (r.step.sum > 0) min_cpu = std::min(min_cpu, 100.0 * r.cpu_ms / (r.step.sum * nthreads));
+  if (nthreads > 1 && min_cpu < 90.0 && !std::getenv("OMP_WAIT_POLICY"))
+    std::printf("\nnote: cpu below 90%%: other processes had the cores while OpenMP threads "
+                "spin-waited at the kernels' barriers. On a shared machine run with "
+                "OMP_WAIT_POLICY=passive (or fewer --threads).\n");
 
   const ModeResult* ung = nullptr;
   const ModeResult* two = nullptr;

@@ -5,7 +5,7 @@
 // build found OpenBLAS, the ratio to cblas_sgemm on the same matmul shapes in the same run.
 // Prints figures only; never a pass/fail.
 //
-//   bench_kernels [--quick] [--reps N] [--isa NAME] [--only linear|f16|q8|attention|conv|misc]
+//   bench_kernels [--quick] [--reps N] [--isa NAME] [--only linear|f16|q8|mini|attention|conv|misc]
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -148,6 +148,38 @@ void bench_linear(const char* only) {
   }
 }
 
+// The f32 matmuls of the mini models (encoder width 256, decoder 192, 196 / 197 image and 256
+// state tokens, memory 64 x 384): small enough that the split over threads decides the time.
+// Each shape on one thread and on all, interleaved.
+void bench_mini(const char* only) {
+  if (!want(only, "mini")) return;
+  const Lin shapes[] = {
+      {196, 256, 768, "enc qkv"},    {196, 256, 256, "enc proj"},   {196, 256, 1024, "enc fc1"},
+      {196, 1024, 256, "enc fc2"},   {197, 192, 576, "dec qkv"},    {197, 192, 192, "dec proj"},
+      {197, 192, 768, "dec fc1"},    {197, 768, 192, "dec fc2"},    {256, 192, 576, "state qkv"},
+      {256, 192, 192, "state proj"}, {256, 768, 192, "state fc2"},  {64, 384, 384, "memory"},
+  };
+  const int T = k::max_threads();
+  std::printf("\nlinear f32, mini-model shapes (M x K -> N)   1 thread ms  %d threads ms  speed-up\n", T);
+  for (const Lin& s : shapes) {
+    const auto x = randn(size_t(s.M) * s.K, 1), w = randn(size_t(s.N) * s.K, 2, 0.05f), b = randn(size_t(s.N), 3);
+    std::vector<float> y(size_t(s.M) * s.N);
+    const k::Matrix W{k::WeightType::f32, w.data(), s.N, s.K};
+    double best[2] = {1e30, 1e30};
+    for (int rep = 0; rep < 20 * g_reps; rep++)
+      for (int i = 0; i < 2; i++) {
+        k::set_threads(i == 0 ? 1 : T);
+        const auto t0 = clk::now();
+        k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N);
+        best[i] = std::min(best[i], std::chrono::duration<double>(clk::now() - t0).count());
+      }
+    k::set_threads(T);
+    char name[64];
+    std::snprintf(name, sizeof name, "%4d x %4d -> %4d %s", s.M, s.K, s.N, s.what);
+    std::printf("%-42s %10.3f %13.3f %8.2fx\n", name, best[0] * 1e3, best[1] * 1e3, best[0] / best[1]);
+  }
+}
+
 void bench_attention(const char* only) {
   if (!want(only, "attention")) return;
   std::printf("\nattention (n_q x n_k, heads x d)        ms  GFLOP/s  %%peak   (4 n_q n_k d per head)\n");
@@ -268,7 +300,7 @@ int main(int argc, char** argv) {
         return 2;
       }
     } else {
-      std::fprintf(stderr, "usage: bench_kernels [--quick] [--reps N] [--isa NAME] [--only linear|f16|q8|attention|conv|misc]\n");
+      std::fprintf(stderr, "usage: bench_kernels [--quick] [--reps N] [--isa NAME] [--only linear|f16|q8|mini|attention|conv|misc]\n");
       return 2;
     }
   }
@@ -288,6 +320,7 @@ int main(int argc, char** argv) {
   std::printf("OpenBLAS: not found at build time (no sgemm comparison)\n");
 #endif
   bench_linear(only);
+  bench_mini(only);
   bench_attention(only);
   bench_conv(only);
   bench_misc(only);

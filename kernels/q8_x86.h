@@ -24,8 +24,7 @@ inline int32_t load_i32(const int8_t* p) {
 // int32 accumulators of the VNNI policies start at the bit pattern of 1.5 * 2^23 (CVT_BIAS): a
 // block's sum s has |s| <= 32 * 127 * 128 < 2^22, so the accumulator then holds the bits of the
 // float 1.5 * 2^23 + s, and one subtraction gives float(s) exactly. The subtraction runs on
-// the FP adders; the conversion (vcvtdq2ps) competes with vpdpbusd for its ports (Zen 5, zmm:
-// 3-7% faster this way).
+// the FP adders; the conversion (vcvtdq2ps) competes with vpdpbusd for its ports (Zen 5, zmm).
 constexpr int32_t kQ8CvtBias = 0x4B400000;
 constexpr float kQ8CvtBiasF = 12582912.0f;  // 1.5 * 2^23
 

@@ -255,10 +255,86 @@ TEST_CASE("linear: Q8_0 weights, int8 path exact on representable inputs, every 
   });
 }
 
+TEST_CASE("linear: Q8_0 int8 path quantizes the activations exactly as the scalar rule, every variant") {
+  // Weight row n is the unit vector e_n (one 1 in block n / 32, scale 1), so y[m][n] is
+  // q[m][n] * d[m][n / 32] rounded once: the vector quantizers must reproduce
+  // q8_quantize_rows_generic's q and d bit for bit. 67 blocks: more than one chunk of scales,
+  // and a partial group of 16 blocks.
+  const int M = 3, K = 67 * 32, N = K;
+  std::vector<float> x(size_t(M) * K);
+  std::mt19937 rng(5);
+  std::normal_distribution<float> nd(0.0f, 1.0f);
+  for (int m = 0; m < M; m++)
+    for (int b = 0; b < K / 32; b++) {
+      float* xb = x.data() + size_t(m) * K + 32 * b;
+      const int kind = (b + m) % 6;
+      for (int j = 0; j < 32; j++) {
+        switch (kind) {
+          case 0: xb[j] = 0.0f; break;                                   // all zero: d = 0
+          case 1: xb[j] = j == 3 ? 127.0f : float(j % 9) - 4.5f; break;  // x / d = k + 0.5
+          case 2: xb[j] = j % 2 ? -0.0f : (j == 0 ? -1e-30f : 0.0f); break;
+          case 3: xb[j] = nd(rng) * 1e3f; break;
+          case 4: xb[j] = nd(rng) * 1e-3f; break;
+          default: xb[j] = j == 7 ? 1e6f : nd(rng); break;
+        }
+      }
+    }
+  std::vector<k::BlockQ8_0> wq(size_t(N) * K / 32);
+  for (int n = 0; n < N; n++)
+    for (int b = 0; b < K / 32; b++) {
+      k::BlockQ8_0& blk = wq[size_t(n) * (K / 32) + b];
+      blk.d = k::fp32_to_fp16_bits(1.0f);
+      for (int j = 0; j < 32; j++) blk.qs[j] = int8_t(32 * b + j == n ? 1 : 0);
+    }
+  const k::Matrix W{k::WeightType::q8_0, wq.data(), N, K};
+  std::vector<unsigned char> ref_scratch(k::linear_scratch_bytes(M, W));
+  const k::Q8Act qa = k::q8_act_view(ref_scratch.data(), M, K);
+  k::q8_quantize_rows_generic(x.data(), M, K, K, qa);
+  for_each_isa([&] {
+    std::vector<unsigned char> scratch(k::linear_scratch_bytes(M, W));
+    std::vector<float> y(size_t(M) * N);
+    k::linear(x.data(), M, K, W, nullptr, y.data(), N, k::Epilogue::none, scratch.data());
+    for (int m = 0; m < M; m++)
+      for (int n = 0; n < N; n++) {
+        CAPTURE(m); CAPTURE(n);
+        const float want = float(qa.q[size_t(m) * qa.Kp + n]) * qa.d[size_t(m) * (K / 32) + n / 32];
+        REQUIRE(y[size_t(m) * N + n] == want);
+      }
+  });
+}
+
+TEST_CASE("linear: Q8_0 int8 path gives the same bits on any thread count, every variant") {
+  // Every output comes from one tile whatever the split of columns and rows over threads.
+  struct S { int M, K, N; };
+  for_each_isa([&] {
+    for (S s : {S{37, 4160, 81}, S{200, 256, 48}, S{5, 96, 1000}}) {
+      CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
+      const auto x = randn(size_t(s.M) * s.K, 31u + s.N);
+      auto w = randn(size_t(s.N) * s.K, 32u + s.N);
+      const auto wq = quantize_weights(w);
+      const auto b = randn(size_t(s.N), 33);
+      const k::Matrix W{k::WeightType::q8_0, wq.data(), s.N, s.K};
+      std::vector<unsigned char> scratch(k::linear_scratch_bytes(s.M, W));
+      const int before = k::max_threads();
+      std::vector<float> y1;
+      for (int t : {1, 2, 3}) {
+        CAPTURE(t);
+        k::set_threads(t);
+        std::vector<float> y(size_t(s.M) * s.N);
+        k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N, k::Epilogue::gelu, scratch.data());
+        if (y1.empty()) y1 = y;
+        CHECK(std::memcmp(y.data(), y1.data(), y.size() * sizeof(float)) == 0);
+      }
+      k::set_threads(before);
+    }
+  });
+}
+
 TEST_CASE("linear: Q8_0 weights on random activations, with and without scratch, every variant") {
   struct S { int M, K, N; };
   for_each_isa([&] {
-    for (S s : {S{1, 64, 5}, S{4, 96, 17}, S{7, 1088, 33}, S{33, 256, 65}}) {
+    // K = 4160: more than one K block on every variant (the partial sums go through y).
+    for (S s : {S{1, 64, 5}, S{4, 96, 17}, S{7, 1088, 33}, S{33, 256, 65}, S{9, 4160, 40}}) {
       CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
       const int ldx = s.K + 8;
       const auto x = randn(size_t(s.M) * ldx, 21u + s.M);
@@ -287,6 +363,36 @@ TEST_CASE("linear: Q8_0 weights on random activations, with and without scratch,
         // And the int8 path stays close to it (activation quantization error only).
         CHECK(nmse(y.data(), ref0.data(), y.size()) < 2e-2);
       }
+    }
+  });
+}
+
+TEST_CASE("linear f32 / f16: the same bits on any thread count, every variant") {
+  // Threads split the columns in whole vectors; each output is computed the same way whatever
+  // the split (narrow panels at the ends of the ranges included).
+  struct S { int M, K, N; };
+  for_each_isa([&] {
+    for (S s : {S{197, 192, 192}, S{37, 300, 70}, S{64, 1200, 1000}, S{6, 40, 17}}) {
+      CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
+      const auto x = randn(size_t(s.M) * s.K, 41u + s.N), w = randn(size_t(s.N) * s.K, 42u + s.N);
+      const auto b = randn(size_t(s.N), 43);
+      std::vector<uint16_t> wh(w.size());
+      for (size_t i = 0; i < w.size(); i++) wh[i] = k::fp32_to_fp16_bits(w[i]);
+      const k::Matrix Ws[2] = {{k::WeightType::f32, w.data(), s.N, s.K}, {k::WeightType::f16, wh.data(), s.N, s.K}};
+      const int before = k::max_threads();
+      for (const k::Matrix& W : Ws) {
+        CAPTURE(int(W.type));
+        std::vector<float> y1;
+        for (int t : {1, 2, 3}) {
+          CAPTURE(t);
+          k::set_threads(t);
+          std::vector<float> y(size_t(s.M) * s.N);
+          k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N, k::Epilogue::gelu);
+          if (y1.empty()) y1 = y;
+          CHECK(std::memcmp(y.data(), y1.data(), y.size() * sizeof(float)) == 0);
+        }
+      }
+      k::set_threads(before);
     }
   });
 }
@@ -469,7 +575,10 @@ TEST_CASE("rope2d: rotate-half pairs, y then x, negative positions, fp16 roundin
     CAPTURE(hd);
     const int heads = 3, rows = 6, ld = heads * hd + 5;
     const auto x0 = randn(size_t(rows) * ld, 41);
-    std::vector<int32_t> pos = {-1, -1, 0, 0, 0, 3, 2, 1, 27, 11, 5, 0};
+    // Few distinct positions (the cos/sin table), then a range too wide for it.
+    for (const std::vector<int32_t>& pos : {std::vector<int32_t>{-1, -1, 0, 0, 0, 3, 2, 1, 3, 1, 2, 0},
+                                            std::vector<int32_t>{-1, -1, 0, 0, 0, 3, 2, 1, 27, 11, 5, 0},
+                                            std::vector<int32_t>{-70, 4, 0, 0, 71, 3, 2, 1, 27, 11, 5, 0}})
     for (int fp16 = 0; fp16 < 2; fp16++) {
       std::vector<float> x = x0, xg = x0;
       k::rope2d(x.data(), rows, ld, heads, hd, pos.data(), 100.0f, 1.0f, fp16 != 0);

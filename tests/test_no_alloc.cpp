@@ -82,11 +82,14 @@ TEST_CASE("the counting allocator sees allocations (the test can fail)") {
 }
 
 TEST_CASE("Stream::step does no heap allocation, from the first frame on") {
-  for (const char* name : {"tiny-linear", "tiny-dpt"}) {
-    CAPTURE(name);
+  // f32 and the quantized conversions (the Q8_0 int8 path takes its scratch from the arena).
+  for (const char* file : {"tiny-linear", "tiny-dpt", "tiny-linear-q8_0", "tiny-dpt-q8_0", "tiny-dpt-f16"}) {
+    CAPTURE(file);
+    const std::string f = file;
+    const std::string name = f.substr(0, f.find('-', 5));  // the golden model the file came from
     mut3r::Model model;
     std::string err;
-    REQUIRE_MESSAGE(model.load(test::out_dir() + "/" + name + ".gguf", &err) == mut3r::Status::ok, err);
+    REQUIRE_MESSAGE(model.load(test::out_dir() + "/" + f + ".gguf", &err) == mut3r::Status::ok, err);
     std::vector<mut3r::NpyArray> frames;
     for (int t = 0; t < 4; t++)
       frames.push_back(test::load_npy(test::golden(name) + "/inputs/img_" + test::frame_tag(t) + ".npy"));

@@ -73,15 +73,10 @@ double g_peak_f32 = 0, g_peak_int8 = 0;
 
 bool want(const char* only, const char* what) { return !only || std::strcmp(only, what) == 0; }
 
+// The converter's Q8_0 encoding of w.
 std::vector<k::BlockQ8_0> to_q8(const std::vector<float>& w) {
   std::vector<k::BlockQ8_0> q(w.size() / 32);
-  for (size_t b = 0; b < q.size(); b++) {
-    float amax = 0;
-    for (int j = 0; j < 32; j++) amax = std::max(amax, std::fabs(w[b * 32 + j]));
-    q[b].d = k::fp32_to_fp16_bits(amax / 127.0f);
-    const float d = k::fp16_bits_to_fp32(q[b].d), id = d > 0 ? 1.0f / d : 0.0f;
-    for (int j = 0; j < 32; j++) q[b].qs[j] = int8_t(std::lround(w[b * 32 + j] * id));
-  }
+  k::encode_q8_0(w.data(), int64_t(w.size()), q.data());
   return q;
 }
 

@@ -35,6 +35,15 @@ namespace {
 
 inline float gelu_erf(float v) { return 0.5f * v * (1.0f + std::erf(v * 0.70710678118654752440f)); }
 
+// y = epilogue(acc) for one output value (acc has the bias).
+inline void store_epilogue(float* y, float acc, Epilogue ep) {
+  switch (ep) {
+    case Epilogue::none: *y = acc; break;
+    case Epilogue::gelu: *y = gelu_erf(acc); break;
+    case Epilogue::residual: *y += acc; break;
+  }
+}
+
 // Dot product of an f32 row with weight row n, converting the weight in chunks on the stack
 // (no allocation, whatever the weight type).
 inline float dot_weight_row(const float* xr, const Matrix& W, int64_t n) {
@@ -79,12 +88,7 @@ void linear_generic(const float* x, int64_t M, int64_t ldx, const Matrix& W, con
     for (int64_t n = 0; n < N; n++) {
       float acc = dot_weight_row(x + m * ldx, W, n);
       if (bias) acc += bias[n];
-      float* yr = y + m * ldy;
-      switch (ep) {
-        case Epilogue::none: yr[n] = acc; break;
-        case Epilogue::gelu: yr[n] = gelu_erf(acc); break;
-        case Epilogue::residual: yr[n] += acc; break;
-      }
+      store_epilogue(y + m * ldy + n, acc, ep);
     }
   }
 }
@@ -168,12 +172,7 @@ void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* 
         acc += float(s) * (d[b] * fp16_bits_to_fp32(w.d));
       }
       if (bias) acc += bias[n];
-      float* yr = y + m * ldy;
-      switch (ep) {
-        case Epilogue::none: yr[n] = acc; break;
-        case Epilogue::gelu: yr[n] = gelu_erf(acc); break;
-        case Epilogue::residual: yr[n] += acc; break;
-      }
+      store_epilogue(y + m * ldy + n, acc, ep);
     }
   }
 }

@@ -131,6 +131,29 @@ int check_options(const mut3r_stream_options* opt) {
   return MUT3R_OK;
 }
 
+// Allocates a model handle and fills it with load(&model, &err); *out stays null on failure.
+template <class Load>
+int new_model(const char* fn, mut3r_model** out, Load load) {
+  mut3r_model* m = new (std::nothrow) mut3r_model;
+  if (!m) {
+    snprintf(t_err, kErrMax, "%s: out of memory", fn);  // no allocation here
+    return MUT3R_OUT_OF_MEMORY;
+  }
+  std::string err;
+  mut3r::Status s;
+  try {
+    s = load(&m->model, &err);
+  } catch (...) {
+    delete m;
+    throw;
+  }
+  if (s != mut3r::Status::ok) {
+    delete m;
+    return report(s, err);
+  }
+  *out = m;
+  return MUT3R_OK;
+}
 }  // namespace
 
 extern "C" {
@@ -147,25 +170,9 @@ int mut3r_model_load(const char* path, mut3r_model** out) {
     if (!out) return invalid("mut3r_model_load: null output pointer");
     *out = nullptr;
     if (!path) return invalid("mut3r_model_load: null path");
-    mut3r_model* m = new (std::nothrow) mut3r_model;
-    if (!m) {
-      set_error("mut3r_model_load: out of memory");
-      return MUT3R_OUT_OF_MEMORY;
-    }
-    std::string err;
-    mut3r::Status s;
-    try {
-      s = m->model.load(path, &err);
-    } catch (...) {
-      delete m;
-      throw;
-    }
-    if (s != mut3r::Status::ok) {
-      delete m;
-      return report(s, err);
-    }
-    *out = m;
-    return MUT3R_OK;
+    return new_model("mut3r_model_load", out, [&](mut3r::Model* model, std::string* err) {
+      return model->load(path, err);
+    });
   });
 }
 
@@ -175,25 +182,9 @@ int mut3r_model_load_memory(const void* data, size_t size, mut3r_model** out) {
     *out = nullptr;
     if (!data) return invalid("mut3r_model_load_memory: null data");
     if (size == 0) return invalid("mut3r_model_load_memory: empty buffer");
-    mut3r_model* m = new (std::nothrow) mut3r_model;
-    if (!m) {
-      set_error("mut3r_model_load_memory: out of memory");
-      return MUT3R_OUT_OF_MEMORY;
-    }
-    std::string err;
-    mut3r::Status s;
-    try {
-      s = m->model.load_memory(data, size, &err);
-    } catch (...) {
-      delete m;
-      throw;
-    }
-    if (s != mut3r::Status::ok) {
-      delete m;
-      return report(s, err);
-    }
-    *out = m;
-    return MUT3R_OK;
+    return new_model("mut3r_model_load_memory", out, [&](mut3r::Model* model, std::string* err) {
+      return model->load_memory(data, size, err);
+    });
   });
 }
 

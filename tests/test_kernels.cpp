@@ -200,20 +200,13 @@ TEST_CASE("linear: f16 weights (converted on the fly), every variant") {
 
 namespace {
 
-// Q8_0 weights of w (GGUF rule: d = amax / 127 as fp16, q = round(w / d)); w is overwritten
-// with the dequantized values.
+// Q8_0 weights of w (the converter's encoding, GGUF's rule); w is overwritten with the
+// dequantized values.
 std::vector<k::BlockQ8_0> quantize_weights(std::vector<float>& w) {
   std::vector<k::BlockQ8_0> q(w.size() / 32);
-  for (size_t b = 0; b < q.size(); b++) {
-    float amax = 0;
-    for (int j = 0; j < 32; j++) amax = std::max(amax, std::fabs(w[b * 32 + j]));
-    q[b].d = k::fp32_to_fp16_bits(amax / 127.0f);
-    const float d = k::fp16_bits_to_fp32(q[b].d), id = d > 0 ? 1.0f / d : 0.0f;
-    for (int j = 0; j < 32; j++) {
-      q[b].qs[j] = int8_t(std::max(-127l, std::min(127l, std::lround(w[b * 32 + j] * id))));
-      w[b * 32 + j] = d * q[b].qs[j];
-    }
-  }
+  k::encode_q8_0(w.data(), int64_t(w.size()), q.data());
+  for (size_t b = 0; b < q.size(); b++)
+    for (int j = 0; j < 32; j++) w[b * 32 + j] = k::fp16_bits_to_fp32(q[b].d) * q[b].qs[j];
   return q;
 }
 

@@ -3,7 +3,8 @@
 # (MUT3R_ISA override), then cross builds for aarch64 and armv7 (armhf) run under qemu-user:
 # aarch64 on a CPU with the dot-product extension (-cpu max: neon-dotprod) and on one without
 # (cortex-a57: neon), armv7 on cortex-a15 (NEON + VFPv4). Under qemu only the tests the
-# kernels decide run: test_kernels (every variant inside), test_golden, test_gating.
+# kernels decide run: test_kernels (every variant inside), test_golden, test_gating and
+# test_quantized (the f16 and Q8_0 conversions through the engine).
 #
 # Packages it needs (Debian):
 #   g++-aarch64-linux-gnu g++-arm-linux-gnueabihf qemu-user
@@ -20,8 +21,8 @@ NATIVE_BUILD="${NATIVE_BUILD:-build-isa}"
 AARCH64_BUILD="${AARCH64_BUILD:-build-aarch64}"
 ARMHF_BUILD="${ARMHF_BUILD:-build-armhf}"
 JOBS="${JOBS:-2}"
-NATIVE_TESTS="${NATIVE_TESTS:-^(test_kernels|test_golden|test_gating|test_no_alloc|test_shapes)$}"
-QEMU_TESTS='^(test_kernels|test_golden|test_gating)$'
+NATIVE_TESTS="${NATIVE_TESTS:-^(test_kernels|test_golden|test_gating|test_no_alloc|test_shapes|test_quantized)$}"
+QEMU_TESTS='^(test_kernels|test_golden|test_gating|test_quantized)$'
 STAGES=("$@")
 [ ${#STAGES[@]} -eq 0 ] && STAGES=(native aarch64 armhf)
 

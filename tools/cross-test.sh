@@ -87,7 +87,7 @@ cross() {
   stamp "$dir: configure + build ($toolchain)"
   cmake -S . -B "$dir" -DCMAKE_TOOLCHAIN_FILE="toolchains/$toolchain.cmake" \
         -DCMAKE_BUILD_TYPE=Release -DMUT3R_BUILD_BENCH=OFF >/dev/null
-  cmake --build "$dir" -j"$JOBS" --target test_kernels test_golden test_gating >/dev/null
+  cmake --build "$dir" -j"$JOBS" --target test_kernels test_golden test_gating test_quantized >/dev/null
   check_isa_objects "$dir" "$toolchain-nm"
   mkdir -p "$dir/tests/out"
   cmake -DCONVERT="$CONVERT" -DDATA="$ROOT/tests/data" -DOUT="$dir/tests/out" \

@@ -58,11 +58,13 @@ async function main() {
     console.log(`warm-up ${i + 1}: ${(performance.now() - t0).toFixed(1)} ms`);
   }
   const ms = [];
+  const cpu0 = process.cpuUsage();
   for (let i = 0; i < opt.runs; i++) {
     t0 = performance.now();
     out = await session.run(feeds);
     ms.push(performance.now() - t0);
   }
+  const cpu = process.cpuUsage(cpu0);
   const tok = out.tokens.data;
   let sum = 0;
   let finite = true;
@@ -83,6 +85,9 @@ async function main() {
     `mean ${mean.toFixed(1)}`);
   console.log(`GFLOP/s (2 x MACs / time): at min ${gflops(sorted[0])}, at median ${gflops(median)}, ` +
     `at mean ${gflops(mean)}`);
+  // Below ~95% when other processes take the cores.
+  const cpuPct = (100 * (cpu.user + cpu.system)) / 1000 / (ms.reduce((a, b) => a + b, 0) * opt.threads);
+  console.log(`cpu: ${cpuPct.toFixed(0)}% (process CPU time / (wall time x ${opt.threads} threads) over the timed runs)`);
   await session.release();
 }
 

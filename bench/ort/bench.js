@@ -36,14 +36,14 @@ async function main() {
   if (m.blockMacs !== m.analytic) throw new Error('MAC count of the graph does not match the formula');
 
   t0 = performance.now();
-  const session = await ort.InferenceSession.create(opt.model, {
+  const runtime = await ort.InferenceSession.create(opt.model, {
     executionProviders: ['cpu'],
     intraOpNumThreads: opt.threads,
     interOpNumThreads: 1,
     executionMode: 'sequential',
     graphOptimizationLevel: 'all',
   });
-  console.log(`session created in ${((performance.now() - t0) / 1000).toFixed(1)} s; ` +
+  console.log(`model loaded in ${((performance.now() - t0) / 1000).toFixed(1)} s; ` +
     `intraOpNumThreads ${opt.threads}, interOpNumThreads 1, graph optimizations all`);
 
   const n = 3 * CFG.H * CFG.W;
@@ -54,14 +54,14 @@ async function main() {
   let out;
   for (let i = 0; i < opt.warmup; i++) {
     t0 = performance.now();
-    out = await session.run(feeds);
+    out = await runtime.run(feeds);
     console.log(`warm-up ${i + 1}: ${(performance.now() - t0).toFixed(1)} ms`);
   }
   const ms = [];
   const cpu0 = process.cpuUsage();
   for (let i = 0; i < opt.runs; i++) {
     t0 = performance.now();
-    out = await session.run(feeds);
+    out = await runtime.run(feeds);
     ms.push(performance.now() - t0);
   }
   const cpu = process.cpuUsage(cpu0);
@@ -88,7 +88,7 @@ async function main() {
   // Below ~95% when other processes take the cores.
   const cpuPct = (100 * (cpu.user + cpu.system)) / 1000 / (ms.reduce((a, b) => a + b, 0) * opt.threads);
   console.log(`cpu: ${cpuPct.toFixed(0)}% (process CPU time / (wall time x ${opt.threads} threads) over the timed runs)`);
-  await session.release();
+  await runtime.release();
 }
 
 main().catch((e) => {

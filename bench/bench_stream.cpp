@@ -2,6 +2,7 @@
 //
 //   bench_stream MODEL.gguf [--size WxH] [--camera WxH] [--frames N] [--threads T]
 //                [--warmup W] [--modes ungated,two-pass,streaming] [--interleave] [--per-frame]
+//                [--outputs self,world,rgb,motion]
 //
 // Each frame is a synthetic 8-bit RGB camera image (default 640x480: a gradient, a texture and
 // a square that moves from frame to frame), preprocessed by mut3r::Preprocessor to the model
@@ -47,7 +48,7 @@ void usage(std::FILE* f) {
   std::fprintf(f,
                "usage: bench_stream MODEL.gguf [--size WxH] [--camera WxH] [--frames N]\n"
                "                    [--threads T] [--warmup W] [--modes LIST] [--interleave]\n"
-               "                    [--per-frame]\n"
+               "                    [--per-frame] [--outputs LIST]\n"
                "\n"
                "  --size WxH     model input (default: the camera image preprocessed at the\n"
                "                 model's training size: 224x224 or 512x384)\n"
@@ -58,7 +59,9 @@ void usage(std::FILE* f) {
                "  --modes LIST   comma-separated: ungated, two-pass, streaming (default all)\n"
                "  --interleave   all modes' streams at once, taking turns frame by frame (the\n"
                "                 default runs one mode after the other, one stream at a time)\n"
-               "  --per-frame    also print every frame's times as it runs\n");
+               "  --per-frame    also print every frame's times as it runs\n"
+               "  --outputs LIST the maps the streams compute: comma-separated self, world,\n"
+               "                 rgb, motion (default all; pose and state always run)\n");
 }
 
 bool parse_size(const char* s, int* w, int* h) {
@@ -185,6 +188,7 @@ int main(int argc, char** argv) {
   std::string model_path;
   int W = 0, H = 0, cam_w = 640, cam_h = 480, frames = 5, warmup = 1, threads = 0;
   bool per_frame = false, interleave = false;
+  unsigned outputs = mut3r::output_all;
   std::vector<const Mode*> modes;
   for (int i = 1; i < argc; ++i) {
     const char* a = argv[i];
@@ -206,6 +210,24 @@ int main(int argc, char** argv) {
       per_frame = true;
     } else if (!std::strcmp(a, "--interleave")) {
       interleave = true;
+    } else if (!std::strcmp(a, "--outputs")) {
+      const char* v = val();
+      if (!v) return usage(stderr), 2;
+      const std::string list = v;
+      outputs = 0;
+      for (size_t b = 0; b <= list.size();) {
+        const size_t e = std::min(list.find(',', b), list.size());
+        const std::string o = list.substr(b, e - b);
+        if (o == "self") outputs |= mut3r::output_self;
+        else if (o == "world") outputs |= mut3r::output_world;
+        else if (o == "rgb") outputs |= mut3r::output_rgb;
+        else if (o == "motion") outputs |= mut3r::output_motion;
+        else {
+          std::fprintf(stderr, "bench_stream: unknown output '%s' (self, world, rgb, motion)\n", o.c_str());
+          return 2;
+        }
+        b = e + 1;
+      }
     } else if (!std::strcmp(a, "--modes")) {
       const char* v = val();
       if (!v) return usage(stderr), 2;
@@ -319,6 +341,9 @@ int main(int argc, char** argv) {
               cam_w, cam_h, W, H, long_side,
               pre.filter() == mut3r::ResampleFilter::lanczos ? "lanczos" : "bicubic", warmup,
               frames, interleave ? "modes interleaved frame by frame" : "one mode after the other");
+  std::printf("outputs:%s%s%s%s + pose (GMAC, GFLOP/s and %%peak count all outputs: 0 otherwise)\n",
+              outputs & mut3r::output_self ? " self" : "", outputs & mut3r::output_world ? " world" : "",
+              outputs & mut3r::output_rgb ? " rgb" : "", outputs & mut3r::output_motion ? " motion" : "");
   {
     const bench::FrameMacs m = bench::frame_mac_breakdown(cfg, H, W, false);
     std::printf("GMAC/frame (t >= 1, ungated): patch %.3f, encoder %.2f, dec_embed %.3f, image "
@@ -349,6 +374,7 @@ int main(int argc, char** argv) {
     opt.threads = threads;
     opt.gate.enabled = md->enabled;
     opt.gate.mode = md->mode;
+    opt.outputs = outputs;
     streams[m].reset(new mut3r::Stream);
     if (streams[m]->create(model, opt, &err) != mut3r::Status::ok) {
       std::fprintf(stderr, "bench_stream: %s: %s\n", md->name, err.c_str());
@@ -434,7 +460,9 @@ int main(int argc, char** argv) {
     return std::string(b);
   };
   for (const ModeResult& r : results) {
-    const double gflops = r.step.sum > 0 ? 2.0 * r.macs / (r.step.sum * 1e-3) * 1e-9 : 0.0;
+    // The MAC formulas count every head: with fewer outputs there is no honest GFLOP/s.
+    const double gflops = r.step.sum > 0 && outputs == mut3r::output_all
+                              ? 2.0 * r.macs / (r.step.sum * 1e-3) * 1e-9 : 0.0;
     const double cpu = r.step.sum > 0 ? 100.0 * r.cpu_ms / (r.step.sum * nthreads) : 0.0;
     char gated[16];
     std::snprintf(gated, sizeof gated, "%d/%d", r.gated, r.total.n);

@@ -1,5 +1,6 @@
 // CUT3R checkpoint -> GGUF. See convert.h.
 #include "convert.h"
+#include "error_text.h"
 
 #include <sys/types.h>
 #include <unistd.h>
@@ -18,16 +19,6 @@
 namespace mut3r {
 
 namespace {
-
-void set_err(std::string* err, const std::string& m) {
-  if (err) *err = m;
-}
-
-std::string shape_str(const std::vector<int64_t>& s) {
-  std::string r = "[";
-  for (size_t i = 0; i < s.size(); ++i) r += (i ? ", " : "") + std::to_string(s[i]);
-  return r + "]";
-}
 
 std::string file_stem(const std::string& path) {
   const size_t slash = path.find_last_of('/');

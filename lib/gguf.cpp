@@ -1,5 +1,6 @@
 // GGUF v3 reader (mmap, zero copy, fully bounds-checked) and writer. See gguf.h.
 #include "gguf.h"
+#include "error_text.h"
 
 #include <fcntl.h>
 #include <sys/stat.h>
@@ -37,16 +38,6 @@ enum : uint32_t {
   T_I64 = 11,
   T_F64 = 12
 };
-
-void set_err(std::string* err, const std::string& m) {
-  if (err) *err = m;
-}
-
-std::string shape_str(const std::vector<int64_t>& s) {
-  std::string r = "[";
-  for (size_t i = 0; i < s.size(); ++i) r += (i ? ", " : "") + std::to_string(s[i]);
-  return r + "]";
-}
 
 bool valid_type(uint32_t t) { return t == 0 || t == 1 || t == 8; }
 

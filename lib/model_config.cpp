@@ -9,6 +9,7 @@
 // False (refused). The pose retriever (LocalMemory) and the head's final_transform blocks use
 // dec_num_heads; the retriever has 2 read and 2 write blocks with mlp ratio 4.
 #include "mut3r/model_config.h"
+#include "error_text.h"
 
 #include <algorithm>
 #include <cctype>
@@ -26,12 +27,6 @@ namespace {
 constexpr int64_t kMaxWidth = 1 << 16;
 constexpr int64_t kMaxDepth = 1024;
 constexpr int64_t kMaxTokens = 1 << 20;
-
-std::string shape_str(const std::vector<int64_t>& s) {
-  std::string r = "[";
-  for (size_t i = 0; i < s.size(); ++i) r += (i ? ", " : "") + std::to_string(s[i]);
-  return r + "]";
-}
 
 bool fail(std::string* err, const std::string& msg) {
   if (err) *err = msg;

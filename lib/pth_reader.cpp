@@ -1,5 +1,6 @@
 // torch.save zip archives and the pickle subset they use. See pth_reader.h.
 #include "pth_reader.h"
+#include "error_text.h"
 
 
 #include <algorithm>
@@ -39,10 +40,6 @@ bool host_little_endian() {
   return b == 1;
 }
 
-void set_err(std::string* err, const std::string& msg) {
-  if (err) *err = msg;
-}
-
 // Checked a*b and a+b for non-negative values below kMaxIndex.
 bool mul_ok(int64_t a, int64_t b, int64_t* r) {
   if (a < 0 || b < 0) return false;
@@ -54,12 +51,6 @@ bool add_ok(int64_t a, int64_t b, int64_t* r) {
   if (a < 0 || b < 0 || a > kMaxIndex - b) return false;
   *r = a + b;
   return true;
-}
-
-std::string shape_str(const std::vector<int64_t>& s) {
-  std::string r = "[";
-  for (size_t i = 0; i < s.size(); ++i) r += (i ? ", " : "") + std::to_string(s[i]);
-  return r + "]";
 }
 
 // ---------------------------------------------------------------------------------------------

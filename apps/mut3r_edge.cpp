@@ -162,16 +162,17 @@ OutputSelection parse_outputs(const std::string& v) {
     const size_t comma = v.find(',', start);
     const std::string name =
         v.substr(start, comma == std::string::npos ? std::string::npos : comma - start);
-    if (name == "self")
+    const unsigned flag = mut3r::output_flag(name);  // the maps; "pose" is the CLI's own
+    if (flag == mut3r::output_self)
       o.self = true;
-    else if (name == "world")
+    else if (flag == mut3r::output_world)
       o.world = true;
-    else if (name == "rgb")
+    else if (flag == mut3r::output_rgb)
       o.rgb = true;
+    else if (flag == mut3r::output_motion)
+      o.motion = true;
     else if (name == "pose")
       o.pose = true;
-    else if (name == "motion")
-      o.motion = true;
     else
       usage_error("bad --outputs '" + v + "': " +
                   (name.empty() ? std::string("empty name") : "unknown output '" + name + "'") +

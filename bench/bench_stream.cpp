@@ -218,14 +218,12 @@ int main(int argc, char** argv) {
       for (size_t b = 0; b <= list.size();) {
         const size_t e = std::min(list.find(',', b), list.size());
         const std::string o = list.substr(b, e - b);
-        if (o == "self") outputs |= mut3r::output_self;
-        else if (o == "world") outputs |= mut3r::output_world;
-        else if (o == "rgb") outputs |= mut3r::output_rgb;
-        else if (o == "motion") outputs |= mut3r::output_motion;
-        else {
+        const unsigned flag = mut3r::output_flag(o);
+        if (!flag) {
           std::fprintf(stderr, "bench_stream: unknown output '%s' (self, world, rgb, motion)\n", o.c_str());
           return 2;
         }
+        outputs |= flag;
         b = e + 1;
       }
     } else if (!std::strcmp(a, "--modes")) {
@@ -295,18 +293,9 @@ int main(int argc, char** argv) {
   {
     mut3r::GgufFile f;
     if (f.open(model_path, &err) == mut3r::Status::ok) {
-      size_t n[9] = {}, bytes[9] = {};
-      for (const mut3r::GgufTensor& t : f.tensors()) {
-        n[uint32_t(t.type)]++;
-        bytes[uint32_t(t.type)] += t.nbytes;
-      }
-      for (mut3r::GgmlType t : {mut3r::GgmlType::f32, mut3r::GgmlType::f16, mut3r::GgmlType::q8_0})
-        if (n[uint32_t(t)]) {
-          char b[96];
-          std::snprintf(b, sizeof b, "%s%zu %s (%.1f MiB)", weight_types.empty() ? "" : ", ",
-                        n[uint32_t(t)], mut3r::ggml_type_name(t), double(bytes[uint32_t(t)]) / 1048576.0);
-          weight_types += b;
-        }
+      mut3r::GgmlTypeTally tally;
+      for (const mut3r::GgufTensor& t : f.tensors()) tally.add(t.type, t.nbytes);
+      weight_types = tally.str();
       const mut3r::GgufValue* wt = f.value("cut3r.weight_type");
       if (wt) weight_types = "--type " + wt->s + ": " + weight_types;
     }

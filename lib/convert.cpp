@@ -178,25 +178,6 @@ void setup_policy_metadata(const ConvertOptions& opt, GgufWriter* w) {
   w->set_str("cut3r.weight_keep", keep);
 }
 
-// Bytes of each type written, for the log.
-struct TypeTally {
-  size_t n[3] = {}, bytes[3] = {};
-  void add(GgmlType t, size_t b) {
-    const int i = t == GgmlType::f32 ? 0 : t == GgmlType::f16 ? 1 : 2;
-    n[i]++;
-    bytes[i] += b;
-  }
-  std::string str() const {
-    static const char* names[3] = {"f32", "f16", "q8_0"};
-    std::string s;
-    for (int i = 0; i < 3; i++)
-      if (n[i])
-        s += std::string(s.empty() ? "" : ", ") + std::to_string(n[i]) + " " + names[i] + " (" +
-             std::to_string(bytes[i]) + " bytes)";
-    return s;
-  }
-};
-
 size_t stored_bytes(const std::vector<int64_t>& shape, GgmlType type) {
   if (shape.empty()) return ggml_row_bytes(type, 1);
   size_t rows = 1;
@@ -283,7 +264,7 @@ Status convert_checkpoint(const PthCheckpoint& ckpt, const std::string& out_path
   setup_policy_metadata(opt, &w);
   std::deque<std::vector<uint8_t>> owned;  // tensors that needed a conversion or a gather
   std::vector<float> values;
-  TypeTally tally;
+  GgmlTypeTally tally;
   size_t copies = 0;
   for (const ConversionPlan::Entry& e : plan.tensors) {
     const PthTensor& t = ckpt.tensors[e.source];
@@ -599,7 +580,7 @@ Status write_random_model(const std::string& preset, const std::string& out_path
 
   std::vector<GgmlType> types;
   size_t max_numel = 0;
-  TypeTally tally;
+  GgmlTypeTally tally;
   for (const ConversionPlan::Entry& e : plan.tensors) {
     types.push_back(storage_type(TensorSpec{e.gguf_name, e.shape, e.use}, opt));
     max_numel = std::max(max_numel, numel_of(e.shape));

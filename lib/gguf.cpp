@@ -314,6 +314,22 @@ size_t ggml_row_bytes(GgmlType t, int64_t n) {
   return 0;
 }
 
+void GgmlTypeTally::add(GgmlType t, size_t nbytes) {
+  const int i = t == GgmlType::f32 ? 0 : t == GgmlType::f16 ? 1 : 2;
+  n[i]++;
+  bytes[i] += nbytes;
+}
+
+std::string GgmlTypeTally::str() const {
+  static const GgmlType types[3] = {GgmlType::f32, GgmlType::f16, GgmlType::q8_0};
+  std::string s;
+  for (int i = 0; i < 3; i++)
+    if (n[i])
+      s += std::string(s.empty() ? "" : ", ") + std::to_string(n[i]) + " " + ggml_type_name(types[i]) +
+           " (" + std::to_string(bytes[i]) + " bytes)";
+  return s;
+}
+
 int64_t GgufTensor::numel() const {
   int64_t n = 1;
   for (int64_t d : shape) n *= d;

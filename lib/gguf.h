@@ -22,6 +22,14 @@ const char* ggml_type_name(GgmlType t);
 // Bytes for `n` elements of a row of type t (n must be a multiple of the block size).
 size_t ggml_row_bytes(GgmlType t, int64_t n);
 
+// Tensors and bytes per storage type (converter logs, benchmark headers).
+struct GgmlTypeTally {
+  size_t n[3] = {}, bytes[3] = {};  // f32, f16, q8_0
+  void add(GgmlType t, size_t nbytes);
+  // "424 f32 (2291240 bytes), 120 q8_0 (567936 bytes)"; the types present, in that order.
+  std::string str() const;
+};
+
 struct GgufTensor {
   std::string name;
   GgmlType type = GgmlType::f32;

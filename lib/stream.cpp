@@ -163,6 +163,14 @@ size_t plan_bytes(Stream::Impl& im, size_t* persistent) {
 
 }  // namespace
 
+unsigned output_flag(const std::string& name) {
+  if (name == "self") return output_self;
+  if (name == "world") return output_world;
+  if (name == "rgb") return output_rgb;
+  if (name == "motion") return output_motion;
+  return 0;
+}
+
 Status Stream::plan_arena_bytes(const Model& model, const StreamOptions& opt, size_t* bytes,
                                 std::string* err) {
   Status s = check_options(model, opt, err);

@@ -135,3 +135,13 @@ TEST_CASE("outputs: bits that name no output are refused") {
   CHECK(mut3r::Stream::plan_arena_bytes(model, opt, &bytes) == mut3r::Status::invalid_argument);
   CHECK(mut3r::StreamOptions().outputs == output_all);
 }
+
+TEST_CASE("output_flag: the names of the maps") {
+  CHECK(mut3r::output_flag("self") == mut3r::output_self);
+  CHECK(mut3r::output_flag("world") == mut3r::output_world);
+  CHECK(mut3r::output_flag("rgb") == mut3r::output_rgb);
+  CHECK(mut3r::output_flag("motion") == mut3r::output_motion);
+  CHECK(mut3r::output_flag("pose") == 0u);  // always computed: not a map
+  CHECK(mut3r::output_flag("") == 0u);
+  CHECK(mut3r::output_flag("Self") == 0u);
+}

@@ -89,6 +89,8 @@ enum OutputFlags : unsigned {
   output_motion = 1u << 3,  // motion: the MUT3R score (computed for gating all the same)
   output_all = output_self | output_world | output_rgb | output_motion,
 };
+// The flag named "self", "world", "rgb" or "motion" (the names of mut3r_edge --outputs), or 0.
+unsigned output_flag(const std::string& name);
 
 struct StreamOptions {
   int width = 0;    // fixed input size in pixels, multiples of the patch size

@@ -9,6 +9,7 @@ add_library(mut3r_kernels STATIC
   norm_generic.cpp
   rope_generic.cpp
   conv_generic.cpp
+  conv_q8.cpp
   runtime.cpp
   dispatch.cpp
 )

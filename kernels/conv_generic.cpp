@@ -17,7 +17,7 @@ void conv2d_generic(const Conv2dArgs& a) {
   const int row_shift = a.out_row0 * a.stride - a.in_row0;  // output row y -> band row y*s + shift
 #pragma omp parallel for schedule(static) num_threads(threads_for(double(a.c_out) * HWo * row_len))
   for (int co = 0; co < a.c_out; co++) {
-    // f32 weights are read in place; f16 / q8_0 are converted per tap.
+    // f32 weights are read in place; f16 / q8_0 (tap-major) are converted per tap.
     const float* wr = a.weight.type == WeightType::f32
                           ? static_cast<const float*>(a.weight.data) + int64_t(co) * row_len
                           : nullptr;
@@ -32,10 +32,11 @@ void conv2d_generic(const Conv2dArgs& a) {
           if (wr) {
             w = wr[ci * KK + ky * k + kx];
           } else {
-            const int64_t idx = int64_t(co) * row_len + ci * KK + ky * k + kx;
-            if (a.weight.type == WeightType::f16)
+            if (a.weight.type == WeightType::f16) {
+              const int64_t idx = int64_t(co) * row_len + ci * KK + ky * k + kx;
               w = fp16_bits_to_fp32(static_cast<const uint16_t*>(a.weight.data)[idx]);
-            else {
+            } else {  // q8_0: tap-major rows
+              const int64_t idx = int64_t(co) * row_len + int64_t(ky * k + kx) * a.c_in + ci;
               const BlockQ8_0* blk = static_cast<const BlockQ8_0*>(a.weight.data) + idx / kQ8Block;
               w = fp16_bits_to_fp32(blk->d) * float(blk->qs[idx % kQ8Block]);
             }

@@ -106,7 +106,8 @@ const IsaTable& isa_table_generic() {
       silu_generic,       rope2d_generic,
       conv_transpose_k_eq_s_generic, upsample2x_bilinear_ac_generic,
       "scalar",           peak_f32_generic,
-      peak_int8_generic,
+      peak_int8_generic,  q8_quantize_generic,
+      q8_linear_generic,
   };
   return t;
 }
@@ -313,8 +314,6 @@ void rope2d(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim, cons
             float base, float f0, bool fp16_round_io) {
   active_isa().rope2d(x, rows, ldx, n_heads, head_dim, pos, base, f0, fp16_round_io);
 }
-
-void conv2d(const Conv2dArgs& a) { active_isa().conv2d(a); }
 
 void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float* weight,
                            const float* bias, int c_out, int k, float* out) {

@@ -24,7 +24,10 @@ const IsaTable* isa_table_neon() {
   if (!(f.neon && f.vfpv4)) return nullptr;
   static const IsaTable t = [] {
     IsaTable r = Body<TraitsNeon>::table("neon", "neon-widening");
-    r.peak_int8_gops = &Q8Gemm<Q8NeonWiden, LinearEpi<Body<TraitsNeon>>>::peak;
+    using G = Q8Gemm<Q8NeonWiden, LinearEpi<Body<TraitsNeon>>>;
+    r.peak_int8_gops = &G::peak;
+    r.q8_quantize = &G::quantize;
+    r.q8_linear_quantized = &G::linear_quantized;
     return r;
   }();
   return &t;

@@ -24,7 +24,10 @@ const IsaTable* isa_table_neon_dotprod() {
   if (!(f.neon && f.asimddp)) return nullptr;
   static const IsaTable t = [] {
     IsaTable r = Body<TraitsNeon>::table("neon-dotprod", "neon-sdot");
-    r.peak_int8_gops = &Q8Gemm<Q8NeonDot, LinearEpi<Body<TraitsNeon>>>::peak;
+    using G = Q8Gemm<Q8NeonDot, LinearEpi<Body<TraitsNeon>>>;
+    r.peak_int8_gops = &G::peak;
+    r.q8_quantize = &G::quantize;
+    r.q8_linear_quantized = &G::linear_quantized;
     return r;
   }();
   return &t;

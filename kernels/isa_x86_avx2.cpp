@@ -12,6 +12,9 @@ namespace kernels {
 void q8_linear_avxvnni(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                        float* y, int64_t ldy, Epilogue ep, void* scratch);
 double q8_peak_avxvnni(int threads);
+void q8_quantize_avxvnni(const float* x, int64_t M, int64_t ldx, const Q8Act& a);
+void q8_linear_quantized_avxvnni(const Q8Act& a, int64_t M, const Matrix& W, const float* bias,
+                                 float* y, int64_t ldy, Epilogue ep);
 
 namespace {
 
@@ -49,7 +52,10 @@ const IsaTable* isa_table_avx2() {
   if (!(f.avx2 && f.fma && f.f16c)) return nullptr;
   static const IsaTable t = [&f] {
     IsaTable r = BodyAvx2::table("avx2", f.avxvnni ? "avx-vnni" : "avx2-maddubs");
-    r.peak_int8_gops = f.avxvnni ? &q8_peak_avxvnni : &Q8Gemm<Q8Avx2Madd, LinearEpi<BodyAvx2>>::peak;
+    using G = Q8Gemm<Q8Avx2Madd, LinearEpi<BodyAvx2>>;
+    r.peak_int8_gops = f.avxvnni ? &q8_peak_avxvnni : &G::peak;
+    r.q8_quantize = f.avxvnni ? &q8_quantize_avxvnni : &G::quantize;
+    r.q8_linear_quantized = f.avxvnni ? &q8_linear_quantized_avxvnni : &G::linear_quantized;
     return r;
   }();
   return &t;

@@ -45,7 +45,10 @@ const IsaTable* isa_table_avx512() {
     return nullptr;
   static const IsaTable t = [] {
     IsaTable r = BodyAvx512::table("avx512", "avx512-vnni");
-    r.peak_int8_gops = &Q8Gemm<Q8Avx512Vnni, LinearEpi<BodyAvx512>>::peak;
+    using G = Q8Gemm<Q8Avx512Vnni, LinearEpi<BodyAvx512>>;
+    r.peak_int8_gops = &G::peak;
+    r.q8_quantize = &G::quantize;
+    r.q8_linear_quantized = &G::linear_quantized;
     return r;
   }();
   return &t;

@@ -107,9 +107,17 @@ void rope2d(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim, cons
 
 // --- convolutions (feature maps [C, H, W]) ------------------------------------------------
 
-// 2-D convolution, square kernel k, stride s, zero padding p. Weight [Cout, Cin*k*k] (PyTorch
-// [Cout, Cin, k, k] flattened). Optional: relu_input applies ReLU to the input on the fly;
-// residual (dense [Cout, h_out, w_out]) is added at the end. bias may be null.
+// 2-D convolution, square kernel k, stride s, zero padding p. Weight [Cout, Cin*k*k]: f32 and
+// f16 as PyTorch's [Cout, Cin, k, k] flattened; Q8_0 tap-major, [Cout, k, k, Cin] flattened
+// (Cin a multiple of 32), so that each block of 32 is 32 input channels at one tap. Optional:
+// relu_input applies ReLU to the input on the fly; residual (dense [Cout, h_out, w_out]) is
+// added at the end. bias may be null.
+//
+// Q8_0 weights take the int8 path of linear() when `scratch` holds conv2d_scratch_bytes(a)
+// bytes (64-byte aligned): each input pixel's channels are quantized to Q8_0 blocks once, an
+// output pixel's row is the quantized pixels under its taps (zero blocks in the padding), and
+// the products are int8 with int32 sums, as in linear(). Without scratch, the scalar path
+// (float inputs against the dequantized weights).
 //
 // Bands of rows (to run a convolution over a tall map a few rows at a time): `in` may hold
 // rows [in_row0, in_row0 + h_in) of the input map and `out` get rows [out_row0, out_row0 +
@@ -128,8 +136,10 @@ struct Conv2dArgs {
   const float* residual = nullptr;
   int in_row0 = 0, out_row0 = 0;
   int64_t in_plane = 0, out_plane = 0;
+  void* scratch = nullptr;  // Q8_0 weights: conv2d_scratch_bytes(*this) bytes, or null
 };
 void conv2d(const Conv2dArgs& a);
+size_t conv2d_scratch_bytes(const Conv2dArgs& a);  // 0 unless the int8 path applies
 
 // Transposed convolution with kernel == stride, no padding (non-overlapping outputs).
 // Weight stored PyTorch-style [Cin, Cout, k, k]. out is [Cout, h*k, w*k].

@@ -5,6 +5,10 @@
 
 #include "kernels.h"
 
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
 namespace mut3r {
 namespace kernels {
 
@@ -22,6 +26,25 @@ static_assert(sizeof(BlockQ8_0) == 34, "Q8_0 block is 34 bytes");
 // Threads for a parallel region doing about `work` multiply-adds: tiny ops stay on one thread
 // (waking a team costs more than they do).
 inline int threads_for(double work) { return work < 32768.0 ? 1 : max_threads(); }
+
+// This thread's number in the current team, and the team's size (0 and 1 outside one).
+// Internal linkage: every variant's source compiles its own copy with its own flags.
+namespace {
+inline int team_id() {
+#ifdef _OPENMP
+  return omp_get_thread_num();
+#else
+  return 0;
+#endif
+}
+inline int team_size() {
+#ifdef _OPENMP
+  return omp_get_num_threads();
+#else
+  return 1;
+#endif
+}
+}  // namespace
 
 // Converts row `r` of W to float (n = W.cols values).
 void weight_row_to_f32(const Matrix& W, int64_t r, float* out);
@@ -60,6 +83,8 @@ Q8Act q8_act_view(void* scratch, int64_t M, int64_t K);
 void q8_quantize_rows_generic(const float* x, int64_t M, int64_t ldx, int64_t K, const Q8Act& a);
 void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* bias, float* y,
                        int64_t ldy, Epilogue ep);
+// The generic variant's IsaTable::q8_quantize (one thread; q8_linear_generic is the other).
+void q8_quantize_generic(const float* x, int64_t M, int64_t ldx, const Q8Act& a);
 
 // --- dispatch --------------------------------------------------------------------------------
 
@@ -88,6 +113,13 @@ struct IsaTable {
   // dot-product instruction (GOP/s, 2 per multiply-add), over `threads` threads.
   double (*peak_f32_gflops)(int threads);
   double (*peak_int8_gops)(int threads);
+  // The int8 path of linear() in two halves, for the convolution, which gathers quantized
+  // rows per tap. q8_quantize (one thread) writes M rows of a.Kp values (a multiple of 32)
+  // into `a` in this variant's representation (the VNNI paths store q + 128);
+  // q8_linear_quantized multiplies rows quantized so (a.Kp == W.cols). Always set as a pair.
+  void (*q8_quantize)(const float* x, int64_t M, int64_t ldx, const Q8Act& a);
+  void (*q8_linear_quantized)(const Q8Act& a, int64_t M, const Matrix& W, const float* bias,
+                              float* y, int64_t ldy, Epilogue ep);
 };
 
 const IsaTable& active_isa();

@@ -155,6 +155,10 @@ void encode_q8_0(const float* x, int64_t n, void* out) {
   }
 }
 
+void q8_quantize_generic(const float* x, int64_t M, int64_t ldx, const Q8Act& a) {
+  q8_quantize_rows_generic(x, M, ldx, a.Kp, a);
+}
+
 void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* bias, float* y,
                        int64_t ldy, Epilogue ep) {
   const int64_t N = W.rows, nb = W.cols / kQ8Block;

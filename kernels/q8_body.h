@@ -207,10 +207,28 @@ struct Q8Gemm {
   // region (the team quantizes its rows, waits, then multiplies).
   static void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                      float* y, int64_t ldy, Epilogue ep, void* scratch) {
+    if (W.cols % kQ8Block != 0) return linear_generic(x, M, ldx, W, bias, y, ldy, ep, scratch);
+    run(x, M, ldx, q8_act_view(scratch, M, W.cols), W, bias, y, ldy, ep);
+  }
+
+  // The two halves of linear(), for callers that build the quantized rows themselves (the
+  // convolution gathers them per tap), see IsaTable::q8_quantize: quantize() (one thread)
+  // writes M rows of a.Kp values into `a` in this policy's representation;
+  // linear_quantized() multiplies rows quantized so (a.Kp == W.cols).
+  static void quantize(const float* x, int64_t M, int64_t ldx, const Q8Act& a) {
+    const int64_t nbk = a.Kp / kQ8Block;
+    for (int64_t m = 0; m < M; m++) quantize_row(x + m * ldx, nbk, a.q + m * a.Kp, a.d + m * nbk);
+  }
+  static void linear_quantized(const Q8Act& a, int64_t M, const Matrix& W, const float* bias,
+                               float* y, int64_t ldy, Epilogue ep) {
+    run(nullptr, M, 0, a, W, bias, y, ldy, ep);
+  }
+
+  // x null: qa already holds the quantized rows.
+  static void run(const float* x, int64_t M, int64_t ldx, const Q8Act& qa, const Matrix& W,
+                  const float* bias, float* y, int64_t ldy, Epilogue ep) {
     const EpiFn epi{bias, ep == Epilogue::gelu};
     const int64_t N = W.rows, K = W.cols;
-    if (K % kQ8Block != 0) return linear_generic(x, M, ldx, W, bias, y, ldy, ep, scratch);
-    const Q8Act qa = q8_act_view(scratch, M, K);
     const int64_t nbk = K / kQ8Block;
     const BlockQ8_0* w = static_cast<const BlockQ8_0*>(W.data);
     const int64_t np = (N + NR - 1) / NR;
@@ -219,12 +237,12 @@ struct Q8Gemm {
 #pragma omp parallel num_threads(threads_for(double(M) * N * K / 4))
     {
       const int t = team_id(), nt = team_size();
-      {
+      if (x) {
         int64_t lo, hi;
         split_range(M, t, nt, 1, &lo, &hi);
         for (int64_t m = lo; m < hi; m++) quantize_row(x + m * ldx, nbk, qa.q + m * qa.Kp, qa.d + m * nbk);
-      }
 #pragma omp barrier
+      }
       // Threads split the columns in whole vectors (balanced even when N is not a multiple of
       // the panel width), or the rows as well when there are fewer panels than threads.
       const int tn = int(std::min<int64_t>(nt, np));

@@ -32,6 +32,15 @@ void q8_linear_avxvnni(const float* x, int64_t M, int64_t ldx, const Matrix& W, 
   Q8Gemm<Q8AvxVnni, LinearEpi<Body<TraitsAvxVnni>>>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
 }
 
+void q8_quantize_avxvnni(const float* x, int64_t M, int64_t ldx, const Q8Act& a) {
+  Q8Gemm<Q8AvxVnni, LinearEpi<Body<TraitsAvxVnni>>>::quantize(x, M, ldx, a);
+}
+
+void q8_linear_quantized_avxvnni(const Q8Act& a, int64_t M, const Matrix& W, const float* bias,
+                                 float* y, int64_t ldy, Epilogue ep) {
+  Q8Gemm<Q8AvxVnni, LinearEpi<Body<TraitsAvxVnni>>>::linear_quantized(a, M, W, bias, y, ldy, ep);
+}
+
 double q8_peak_avxvnni(int threads) {
   return Q8Gemm<Q8AvxVnni, LinearEpi<Body<TraitsAvxVnni>>>::peak(threads);
 }

@@ -36,21 +36,6 @@ namespace mut3r {
 namespace kernels {
 namespace {
 
-inline int team_id() {
-#ifdef _OPENMP
-  return omp_get_thread_num();
-#else
-  return 0;
-#endif
-}
-inline int team_size() {
-#ifdef _OPENMP
-  return omp_get_num_threads();
-#else
-  return 1;
-#endif
-}
-
 // Contiguous share `t` of `n` items split over `nt` parts, aligned to `align`.
 inline void split_range(int64_t n, int t, int nt, int64_t align, int64_t* lo, int64_t* hi) {
   const int64_t units = (n + align - 1) / align;

@@ -141,8 +141,8 @@ Status plan_conversion(const std::vector<CheckpointTensorInfo>& tensors,
 // Storage policy
 
 std::vector<std::string> default_keep_patterns() {
-  return {"patch_embed.*", "head.proj.fc2.*", "head.cross_proj.fc2.*", "head.rgb_proj.fc2.*",
-          "head.pose_head.mlp.fc2.*"};
+  return {"patch_embed.*",         "head.proj.fc2.*",          "head.cross_proj.fc2.*",
+          "head.rgb_proj.fc2.*",   "head.pose_head.mlp.fc2.*", "head.dpt_*.head.4.*"};
 }
 
 std::vector<std::string> effective_keep_patterns(const ConvertOptions& opt) {
@@ -184,6 +184,9 @@ size_t stored_bytes(const std::vector<int64_t>& shape, GgmlType type) {
   for (size_t i = 0; i + 1 < shape.size(); i++) rows *= size_t(shape[i]);
   return rows * ggml_row_bytes(type, shape.back());
 }
+size_t stored_bytes(const TensorSpec& spec, GgmlType type) {
+  return stored_bytes(stored_shape(spec, type), type);
+}
 
 }  // namespace
 
@@ -208,24 +211,41 @@ Status check_keep_patterns(const std::vector<std::string>& keep, std::string* er
 }
 
 GgmlType storage_type(const TensorSpec& spec, const ConvertOptions& opt) {
-  if (spec.use != TensorUse::linear || opt.type == GgmlType::f32) return GgmlType::f32;
+  if (spec.use == TensorUse::param || opt.type == GgmlType::f32) return GgmlType::f32;
+  // Convolutions: Q8_0 with --type q8_0 (the int8 path), else f32, the operand of the f32
+  // kernel (f16 weights would take the slow converting path).
+  const bool conv = spec.use == TensorUse::conv;
+  if (conv && opt.type != GgmlType::q8_0) return GgmlType::f32;
   for (const std::string& p : effective_keep_patterns(opt)) {
     std::string glob;
     bool forced;
     GgmlType t = GgmlType::f32;
     split_keep(p, &glob, &forced, &t);
-    if (fnmatch(glob.c_str(), spec.name.c_str(), 0) == 0) return forced ? t : more_precise(opt.type);
+    if (fnmatch(glob.c_str(), spec.name.c_str(), 0) == 0)
+      return forced ? t : conv ? GgmlType::f32 : more_precise(opt.type);
   }
+  if (conv)  // tap-major blocks: 32 input channels at one tap
+    return spec.shape.size() == 4 && spec.shape[1] % 32 == 0 ? GgmlType::q8_0 : GgmlType::f32;
   if (opt.type == GgmlType::q8_0 && (spec.shape.empty() || spec.shape.back() % 32 != 0))
     return GgmlType::f16;  // rows do not split into blocks of 32
   return opt.type;
 }
 
-void encode_tensor(const float* x, const std::vector<int64_t>& shape, GgmlType type,
+void encode_tensor(const float* x, const TensorSpec& spec, GgmlType type,
                    std::vector<uint8_t>* out) {
+  const std::vector<int64_t>& shape = spec.shape;
   size_t n = 1;
   for (int64_t d : shape) n *= size_t(d);
-  out->assign(stored_bytes(shape, type), 0);
+  std::vector<float> tap_major;
+  if (stored_shape(spec, type) != shape) {  // [out, in, k, k] -> [out, k, k, in]
+    const int64_t O = shape[0], I = shape[1], KK = shape[2] * shape[3];
+    tap_major.resize(n);
+    for (int64_t o = 0; o < O; o++)
+      for (int64_t i = 0; i < I; i++)
+        for (int64_t t = 0; t < KK; t++) tap_major[size_t((o * KK + t) * I + i)] = x[(o * I + i) * KK + t];
+    x = tap_major.data();
+  }
+  out->assign(stored_bytes(spec, type), 0);
   switch (type) {
     case GgmlType::f32:
       std::memcpy(out->data(), x, n * sizeof(float));
@@ -284,12 +304,13 @@ Status convert_checkpoint(const PthCheckpoint& ckpt, const std::string& out_path
         x = values.data();
       }
       owned.emplace_back();
-      encode_tensor(x, e.shape, type, &owned.back());
+      encode_tensor(x, TensorSpec{e.gguf_name, e.shape, e.use}, type, &owned.back());
       data = owned.back().data();
       nbytes = owned.back().size();
       ++copies;
     }
-    w.add_tensor(e.gguf_name, type, e.shape, data, nbytes);
+    w.add_tensor(e.gguf_name, type, stored_shape(TensorSpec{e.gguf_name, e.shape, e.use}, type),
+                 data, nbytes);
     tally.add(type, nbytes);
   }
   s = w.write(out_path, err);
@@ -584,7 +605,7 @@ Status write_random_model(const std::string& preset, const std::string& out_path
   for (const ConversionPlan::Entry& e : plan.tensors) {
     types.push_back(storage_type(TensorSpec{e.gguf_name, e.shape, e.use}, opt));
     max_numel = std::max(max_numel, numel_of(e.shape));
-    tally.add(types.back(), stored_bytes(e.shape, types.back()));
+    tally.add(types.back(), stored_bytes(TensorSpec{e.gguf_name, e.shape, e.use}, types.back()));
   }
   std::vector<float> buf(max_numel, 0.0f);  // f32 is the largest encoding: also the zero bytes
   std::vector<uint8_t> encoded;
@@ -599,7 +620,9 @@ Status write_random_model(const std::string& preset, const std::string& out_path
     setup_policy_metadata(opt, &w);
     for (size_t i = 0; i < plan.tensors.size(); ++i) {
       const ConversionPlan::Entry& e = plan.tensors[i];
-      w.add_tensor(e.gguf_name, types[i], e.shape, buf.data(), stored_bytes(e.shape, types[i]));
+      const TensorSpec spec{e.gguf_name, e.shape, e.use};
+      w.add_tensor(e.gguf_name, types[i], stored_shape(spec, types[i]), buf.data(),
+                   stored_bytes(spec, types[i]));
     }
     s = w.write(tmp, err);
     if (s != Status::ok) {
@@ -651,7 +674,7 @@ Status write_random_model(const std::string& preset, const std::string& out_path
       std::fclose(f);
       return fail_io("'" + tmp + "' is too large for this platform's file offsets");
     }
-    encode_tensor(buf.data(), e.shape, types[i], &encoded);
+    encode_tensor(buf.data(), TensorSpec{e.gguf_name, e.shape, e.use}, types[i], &encoded);
     ok = fseeko(f, off_t(at), SEEK_SET) == 0 &&
          std::fwrite(encoded.data(), 1, encoded.size(), f) == encoded.size();
   }

@@ -20,9 +20,12 @@ namespace mut3r {
 // patch embedding); the other tensors keep more precision:
 //  - norms, biases, tokens, positional data, memory and transposed-conv weights: f32 (the
 //    engine reads them as plain floats; they are a fraction of a percent of the bytes);
-//  - Conv2d weights (the DPT head): f32, the operand the convolution kernel reads in place;
+//  - Conv2d weights (the DPT head): with q8_0, Q8_0 stored tap-major (stored_shape()) when
+//    the input channels are a multiple of 32 (the int8 path); otherwise f32, the operand the
+//    f32 convolution kernel reads in place;
 //  - matrices whose name matches a keep pattern: one step up (q8_0 -> f16, f16 -> f32), or
-//    the type the pattern names ("PATTERN=f32");
+//    the type the pattern names ("PATTERN=f32"); convolutions matching one: f32 (or the type
+//    named);
 //  - with q8_0, a matrix whose rows are not a multiple of 32 (the block rule): f16.
 // Keep patterns are shell globs on GGUF tensor names ('*' also matches dots).
 struct ConvertOptions {
@@ -42,8 +45,9 @@ std::vector<std::string> effective_keep_patterns(const ConvertOptions& opt);
 Status check_keep_patterns(const std::vector<std::string>& keep, std::string* err);
 // The type the converter stores `spec` as under `opt` (patterns assumed valid).
 GgmlType storage_type(const TensorSpec& spec, const ConvertOptions& opt);
-// f32 values -> the bytes of a tensor of `shape` stored as `type` (row rule already checked).
-void encode_tensor(const float* x, const std::vector<int64_t>& shape, GgmlType type,
+// f32 values of `spec` (PyTorch order) -> its bytes stored as `type` (row rule already
+// checked), in the layout of stored_shape(spec, type).
+void encode_tensor(const float* x, const TensorSpec& spec, GgmlType type,
                    std::vector<uint8_t>* out);
 
 // A checkpoint tensor as the validation sees it.

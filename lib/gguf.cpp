@@ -893,6 +893,13 @@ Status config_from_gguf(const GgufFile& f, ModelConfig* out, std::string* err) {
   return Status::ok;
 }
 
+std::vector<int64_t> stored_shape(const TensorSpec& spec, GgmlType type) {
+  const std::vector<int64_t>& s = spec.shape;
+  if (spec.use == TensorUse::conv && type == GgmlType::q8_0 && s.size() == 4)
+    return {s[0], s[2], s[3], s[1]};
+  return s;
+}
+
 Status validate_tensors(const GgufFile& f, const ModelConfig& cfg, std::string* err) {
   const std::vector<TensorSpec> want = expected_tensors(cfg);
   std::map<std::string, const TensorSpec*> by_name;
@@ -904,9 +911,11 @@ Status validate_tensors(const GgufFile& f, const ModelConfig& cfg, std::string* 
               "unexpected tensor '" + t.name + "' " + shape_str(t.shape) + " in the GGUF file");
       return Status::model_mismatch;
     }
-    if (t.shape != it->second->shape) {
+    const std::vector<int64_t> want_shape = stored_shape(*it->second, t.type);
+    if (t.shape != want_shape) {
       set_err(err, "tensor '" + t.name + "' has shape " + shape_str(t.shape) + ", expected " +
-                       shape_str(it->second->shape));
+                       shape_str(want_shape) +
+                       (want_shape != it->second->shape ? " (Q8_0 convolution weights are tap-major)" : ""));
       return Status::model_mismatch;
     }
     if (t.type != GgmlType::f32 && it->second->use == TensorUse::param) {

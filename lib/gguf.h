@@ -114,4 +114,9 @@ Status config_from_gguf(const GgufFile& f, ModelConfig* cfg, std::string* err);
 // no other tensor is. The error names the first tensor at fault.
 Status validate_tensors(const GgufFile& f, const ModelConfig& cfg, std::string* err);
 
+// The shape a tensor of `spec` is stored with as `type`: the spec's (PyTorch order), except
+// Q8_0 convolution weights, which are tap-major, [out, k, k, in] (each block of 32 is then 32
+// input channels at one tap; see kernels::Conv2dArgs).
+std::vector<int64_t> stored_shape(const TensorSpec& spec, GgmlType type);
+
 }  // namespace mut3r

@@ -426,14 +426,22 @@ k::Conv2dArgs conv_args(const float* in, int h, int w, const ConvW& W, int strid
   return a;
 }
 
+// Arena scratch for the convolution's int8 path (Q8_0 weights), none otherwise.
+void conv2d_with_scratch(Ctx& c, k::Conv2dArgs a) {
+  ArenaScope scope(c.arena);
+  const size_t bytes = k::conv2d_scratch_bytes(a);
+  a.scratch = bytes ? c.alloc((bytes + 3) / 4) : nullptr;
+  if (c.plan()) return;
+  k::conv2d(a);
+}
+
 void conv(Ctx& c, const float* in, int h, int w, const ConvW& W, int stride, float* out,
           bool relu_in = false, const float* residual = nullptr, bool relu_out = false) {
-  if (c.plan()) return;
   k::Conv2dArgs a = conv_args(in, h, w, W, stride, out);
   a.relu_input = relu_in;
   a.relu_output = relu_out;
   a.residual = residual;
-  k::conv2d(a);
+  conv2d_with_scratch(c, a);
 }
 
 // [N, C] tokens -> [C, gh, gw].
@@ -535,7 +543,7 @@ void window_drop_above(Ctx& c, RowWindow* win, int lo) {
 // (channel stride out_plane).
 void conv_rows(Ctx& c, const ConvW& W, const RowWindow& in, int y0, int y1, float* out,
                int64_t out_plane, bool relu_out = false) {
-  if (c.plan() || y1 <= y0) return;
+  if (y1 <= y0) return;
   k::Conv2dArgs a = conv_args(in.data, in.hi - in.lo, in.w, W, 1, out);
   a.in_row0 = in.lo;
   a.in_plane = in.plane();
@@ -543,7 +551,7 @@ void conv_rows(Ctx& c, const ConvW& W, const RowWindow& in, int y0, int y1, floa
   a.out_row0 = y0;
   a.out_plane = out_plane;
   a.relu_output = relu_out;
-  k::conv2d(a);
+  conv2d_with_scratch(c, a);
 }
 
 // Output rows [y0, y1) of the x2 upsampling (align_corners) of an h-row map `in` holds rows
@@ -609,7 +617,8 @@ void dpt_tail_forward(Ctx& c, const DptW& W, const float* t, int h, int w, int b
   RowWindow z = alloc_window(c, F2, W2, cap_z);      // head0 output [F/2, H/2, W/2]
   RowWindow zu = alloc_window(c, F2, Wd, cap_up);    // its x2 upsampling [F/2, H, W]
   float* z2 = c.alloc(size_t(L) * band * Wd);        // head2 output of one band
-  if (c.plan()) return;
+  // The band loop runs when planning too (moving no data): the convolutions plan their
+  // scratch per band.
   const RowWindow t_all = window_of(t, F, w, 0, h);
   for (int r0 = 0; r0 < H; r0 += band) {
     const TailRows r = tail_rows(W, H, band, r0);

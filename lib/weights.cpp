@@ -71,10 +71,11 @@ struct Binder {
     c.w = matrix(p + ".weight");
     c.b = has_bias ? f32(p + ".bias") : nullptr;
     const GgufTensor* t = find(p + ".weight");
-    if (t && t->shape.size() == 4) {
+    if (t && t->shape.size() == 4) {  // [out, in, k, k]; Q8_0 tap-major [out, k, k, in]
+      const bool tap_major = t->type == GgmlType::q8_0;
       c.c_out = int(t->shape[0]);
-      c.c_in = int(t->shape[1]);
-      c.k = int(t->shape[2]);
+      c.c_in = int(t->shape[tap_major ? 3 : 1]);
+      c.k = int(t->shape[tap_major ? 1 : 2]);
     }
     return c;
   }
@@ -184,7 +185,10 @@ Status bind_weight_shapes(const ModelConfig& cfg, ModelWeights* w, std::string* 
   for (const TensorSpec& spec : expected_tensors(cfg)) {
     GgufTensor& t = shapes[spec.name];
     t.name = spec.name;
-    t.shape = spec.shape;
+    // Matrices and convolutions as Q8_0, whose int8 path needs arena scratch (f32 and f16
+    // need none): the plan is then an upper bound for every file of the architecture.
+    t.type = spec.use == TensorUse::param ? GgmlType::f32 : GgmlType::q8_0;
+    t.shape = stored_shape(spec, t.type);
   }
   const TensorLookup find = [&shapes](const std::string& name) -> const GgufTensor* {
     auto it = shapes.find(name);

@@ -210,6 +210,20 @@ std::vector<k::BlockQ8_0> quantize_weights(std::vector<float>& w) {
   return q;
 }
 
+// Q8_0 blocks with integer values in [-127, 127] and power-of-two scales (exact in fp16), and
+// their values as doubles.
+void exact_q8_weights(std::mt19937& rng, std::vector<k::BlockQ8_0>* wq, std::vector<double>* wd) {
+  std::uniform_int_distribution<int> U(-127, 127);
+  for (size_t b = 0; b < wq->size(); b++) {
+    const float d = std::ldexp(1.0f, -int(b % 5) - 3);
+    (*wq)[b].d = k::fp32_to_fp16_bits(d);
+    for (int j = 0; j < 32; j++) {
+      (*wq)[b].qs[j] = int8_t(U(rng));
+      (*wd)[b * 32 + j] = double(d) * (*wq)[b].qs[j];
+    }
+  }
+}
+
 }  // namespace
 
 TEST_CASE("linear: Q8_0 weights, int8 path exact on representable inputs, every variant") {
@@ -225,14 +239,7 @@ TEST_CASE("linear: Q8_0 weights, int8 path exact on representable inputs, every 
       for (size_t i = 0; i < x.size(); i++) x[i] = i % 32 == 5 ? 127.0f : float(U(rng));
       std::vector<k::BlockQ8_0> wq(size_t(s.N) * s.K / 32);
       std::vector<double> wd(size_t(s.N) * s.K);
-      for (size_t b = 0; b < wq.size(); b++) {
-        const float d = std::ldexp(1.0f, -int(b % 5) - 3);
-        wq[b].d = k::fp32_to_fp16_bits(d);
-        for (int j = 0; j < 32; j++) {
-          wq[b].qs[j] = int8_t(U(rng));
-          wd[b * 32 + j] = double(d) * wq[b].qs[j];
-        }
-      }
+      exact_q8_weights(rng, &wq, &wd);
       k::Matrix W{k::WeightType::q8_0, wq.data(), s.N, s.K};
       std::vector<unsigned char> scratch(k::linear_scratch_bytes(s.M, W) + 1);
       std::vector<float> y(size_t(s.M) * s.N);
@@ -649,6 +656,100 @@ TEST_CASE("conv2d: kernel 1/3, stride 1/2, padding, fused ReLU and residual, eve
               ref[(size_t(co) * ho + y) * wo + x] = acc;
             }
         CHECK(nmse(out.data(), ref.data(), out.size()) < 1e-10);
+      }
+    }
+  });
+}
+
+TEST_CASE("conv2d: Q8_0 tap-major weights, int8 path with scratch, bands, every variant") {
+  struct S { int cin, cout, h, w, kk, stride; };
+  // Cin in whole blocks; more output pixels than one GEMM chunk (630); stride 2; 1x1.
+  const S shapes[] = {{32, 5, 4, 7, 3, 1}, {64, 33, 5, 9, 3, 2}, {32, 3, 6, 3, 1, 1},
+                      {96, 17, 3, 40, 3, 1}, {32, 7, 9, 70, 3, 1}};
+  for_each_isa([&] {
+    for (S s : shapes) {
+      CAPTURE(s.cin); CAPTURE(s.cout); CAPTURE(s.h); CAPTURE(s.w); CAPTURE(s.kk); CAPTURE(s.stride);
+      const int pad = s.kk / 2, KK = s.kk * s.kk;
+      const int ho = (s.h + 2 * pad - s.kk) / s.stride + 1, wo = (s.w + 2 * pad - s.kk) / s.stride + 1;
+      const int64_t K = int64_t(KK) * s.cin;
+      // Inputs: integers |x| <= 127 with +127 in every 32-channel block of every pixel (each
+      // pixel's blocks quantize with scale 1, exactly, also after a ReLU); weights: integers
+      // times a power of two per block (exact fp16 scales). The int8 path is then exact.
+      std::mt19937 rng(11u + s.cin + s.w);
+      std::uniform_int_distribution<int> U(-127, 127);
+      std::vector<float> in(size_t(s.cin) * s.h * s.w);
+      for (int ci = 0; ci < s.cin; ci++)
+        for (int p = 0; p < s.h * s.w; p++) in[size_t(ci) * s.h * s.w + p] = ci % 32 == 5 ? 127.0f : float(U(rng));
+      std::vector<k::BlockQ8_0> wq(size_t(s.cout) * K / 32);
+      std::vector<double> wd(size_t(s.cout) * K);  // tap-major, dequantized
+      exact_q8_weights(rng, &wq, &wd);
+      const auto bias = randn(size_t(s.cout), 55);
+      const auto res = randn(size_t(s.cout) * ho * wo, 56);
+      for (int variant = 0; variant < 2; variant++) {
+        k::Conv2dArgs a;
+        a.in = in.data(); a.c_in = s.cin; a.h_in = s.h; a.w_in = s.w;
+        a.weight = k::Matrix{k::WeightType::q8_0, wq.data(), s.cout, K};
+        a.bias = bias.data();
+        a.k = s.kk; a.stride = s.stride; a.pad = pad;
+        a.c_out = s.cout; a.h_out = ho; a.w_out = wo;
+        a.relu_input = variant == 1;
+        a.relu_output = variant == 1;
+        a.residual = variant == 1 ? res.data() : nullptr;
+        std::vector<double> ref(size_t(s.cout) * ho * wo);
+        for (int co = 0; co < s.cout; co++)
+          for (int y = 0; y < ho; y++)
+            for (int x = 0; x < wo; x++) {
+              double acc = bias[size_t(co)];
+              for (int ky = 0; ky < s.kk; ky++)
+                for (int kx = 0; kx < s.kk; kx++) {
+                  const int iy = y * s.stride - pad + ky, ix = x * s.stride - pad + kx;
+                  if (iy < 0 || ix < 0 || iy >= s.h || ix >= s.w) continue;
+                  for (int ci = 0; ci < s.cin; ci++) {
+                    double v = in[(size_t(ci) * s.h + iy) * s.w + ix];
+                    if (a.relu_input) v = std::max(v, 0.0);
+                    acc += v * wd[size_t(co) * K + (ky * s.kk + kx) * s.cin + ci];
+                  }
+                }
+              if (a.relu_output) acc = std::max(acc, 0.0);
+              if (a.residual) acc += res[(size_t(co) * ho + y) * wo + x];
+              ref[(size_t(co) * ho + y) * wo + x] = acc;
+            }
+        // Without scratch: the scalar path (float inputs, dequantized weights).
+        std::vector<float> plain(ref.size());
+        a.out = plain.data();
+        k::conv2d(a);
+        CHECK(nmse(plain.data(), ref.data(), ref.size()) < 1e-12);
+        // With scratch: the int8 path.
+        const size_t bytes = k::conv2d_scratch_bytes(a);
+        REQUIRE(bytes > 0);
+        std::vector<uint64_t> scratch(bytes / 8 + 16);
+        a.scratch = reinterpret_cast<void*>((reinterpret_cast<uintptr_t>(scratch.data()) + 63) / 64 * 64);
+        std::vector<float> out(ref.size());
+        a.out = out.data();
+        k::conv2d(a);
+        CHECK(nmse(out.data(), ref.data(), ref.size()) < 1e-12);
+        // By row bands (stride 1): the whole map's values, bit for bit.
+        if (s.stride != 1) continue;
+        std::vector<float> banded(ref.size(), -1.0f);
+        for (int y0 = 0; y0 < ho; y0 += 2) {
+          const int y1 = std::min(ho, y0 + 2);
+          const int lo = std::max(0, y0 - pad), hi = std::min(s.h, y1 - 1 - pad + s.kk);
+          k::Conv2dArgs b = a;
+          b.in = in.data() + size_t(lo) * s.w;
+          b.h_in = hi - lo;
+          b.in_row0 = lo;
+          b.in_plane = int64_t(s.h) * s.w;
+          b.out = banded.data() + size_t(y0) * wo;
+          b.h_out = y1 - y0;
+          b.out_row0 = y0;
+          b.out_plane = int64_t(ho) * wo;
+          b.residual = nullptr;
+          b.relu_output = false;
+          std::vector<uint64_t> sb(k::conv2d_scratch_bytes(b) / 8 + 16);
+          b.scratch = reinterpret_cast<void*>((reinterpret_cast<uintptr_t>(sb.data()) + 63) / 64 * 64);
+          k::conv2d(b);
+        }
+        if (variant == 0) CHECK(std::memcmp(banded.data(), out.data(), out.size() * sizeof(float)) == 0);
       }
     }
   });

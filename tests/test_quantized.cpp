@@ -155,8 +155,24 @@ TEST_CASE("storage policy of the converted files") {
       CHECK(type_of(*f, "pose_retriever.mem") == GgmlType::f32);
     }
     if (std::string(m) == "tiny-dpt") {
-      CHECK(type_of(q8, "head.dpt_self.scratch.layer1_rn.weight") == GgmlType::f32);
-      CHECK(type_of(q8, "head.dpt_self.act_postprocess.0.1.weight") == GgmlType::f32);
+      CHECK(type_of(q8, "head.dpt_self.act_postprocess.0.1.weight") == GgmlType::f32);  // ConvT
+      CHECK(type_of(q8, "head.dpt_self.head.4.weight") == GgmlType::f32);  // the last conv, kept
+      // Convolutions: Q8_0, tap-major, where the input channels make whole blocks; else f32.
+      mut3r::ModelConfig cfg;
+      REQUIRE(mut3r::config_from_gguf(q8, &cfg, &err) == mut3r::Status::ok);
+      int q8_convs = 0;
+      for (const mut3r::TensorSpec& s : mut3r::expected_tensors(cfg)) {
+        if (s.use != mut3r::TensorUse::conv) continue;
+        CAPTURE(s.name);
+        const mut3r::GgufTensor* t = q8.tensor(s.name);
+        REQUIRE(t);
+        const bool kept = s.name.find(".head.4.") != std::string::npos;
+        CHECK(t->type == (s.shape[1] % 32 == 0 && !kept ? GgmlType::q8_0 : GgmlType::f32));
+        CHECK(t->shape == mut3r::stored_shape(s, t->type));
+        CHECK(type_of(f16, s.name) == GgmlType::f32);
+        q8_convs += t->type == GgmlType::q8_0;
+      }
+      CHECK(q8_convs > 10);
     } else {
       CHECK(type_of(q8, "head.proj.fc1.weight") == GgmlType::q8_0);
       CHECK(type_of(q8, "head.proj.fc2.weight") == GgmlType::f16);
@@ -175,11 +191,17 @@ TEST_CASE("storage_type: keep patterns, explicit types, the block rule") {
   const TensorSpec odd{"dec_blocks.0.attn.qkv.weight", {96, 48}, TensorUse::linear};
   const TensorSpec pe{"patch_embed.proj.weight", {64, 3, 16, 16}, TensorUse::linear};
   const TensorSpec conv{"head.dpt_self.head.0.weight", {16, 32, 3, 3}, TensorUse::conv};
+  const TensorSpec conv_odd{"head.dpt_self.head.0.weight", {16, 48, 3, 3}, TensorUse::conv};
+  const TensorSpec conv_last{"head.dpt_self.head.4.weight", {4, 32, 1, 1}, TensorUse::conv};
   const TensorSpec bias{"dec_blocks.0.attn.qkv.bias", {96}, TensorUse::param};
   CHECK(mut3r::storage_type(qkv, q8) == GgmlType::q8_0);
   CHECK(mut3r::storage_type(odd, q8) == GgmlType::f16);  // 48 is not a multiple of 32
   CHECK(mut3r::storage_type(pe, q8) == GgmlType::f16);   // default keep list
-  CHECK(mut3r::storage_type(conv, q8) == GgmlType::f32);
+  CHECK(mut3r::storage_type(conv, q8) == GgmlType::q8_0);     // tap-major blocks of Cin = 32
+  CHECK(mut3r::storage_type(conv_odd, q8) == GgmlType::f32);  // Cin = 48: no whole blocks
+  CHECK(mut3r::storage_type(conv_last, q8) == GgmlType::f32); // default keep list, kept f32
+  CHECK(mut3r::stored_shape(conv, GgmlType::q8_0) == std::vector<int64_t>{16, 3, 3, 32});
+  CHECK(mut3r::stored_shape(conv, GgmlType::f32) == conv.shape);
   CHECK(mut3r::storage_type(bias, q8) == GgmlType::f32);
   q8.keep_given = true;  // an empty list: nothing kept; the patch embedding's 16-wide rows: f16
   CHECK(mut3r::storage_type(pe, q8) == GgmlType::f16);
@@ -192,6 +214,7 @@ TEST_CASE("storage_type: keep patterns, explicit types, the block rule") {
   CHECK(mut3r::storage_type(qkv, f16) == GgmlType::f16);
   CHECK(mut3r::storage_type(odd, f16) == GgmlType::f16);
   CHECK(mut3r::storage_type(pe, f16) == GgmlType::f32);
+  CHECK(mut3r::storage_type(conv, f16) == GgmlType::f32);  // the f32 convolution kernel's operand
   std::string err;
   CHECK(mut3r::check_keep_patterns({"a.*=q8_0"}, &err) == mut3r::Status::invalid_argument);
   CHECK(err.find("a.*=q8_0") != std::string::npos);

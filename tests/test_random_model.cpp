@@ -387,7 +387,8 @@ TEST_CASE("random models in f16 / q8_0: the f32 model's tensors, stored by the p
       REQUIRE(tb);
       CHECK(tb->type == storage_type(spec, opt));
       at_target += tb->type == type;
-      encode_tensor(static_cast<const float*>(ta->data), spec.shape, tb->type, &want);
+      CHECK(tb->shape == stored_shape(spec, tb->type));
+      encode_tensor(static_cast<const float*>(ta->data), spec, tb->type, &want);
       REQUIRE(want.size() == tb->nbytes);
       CHECK_MESSAGE(std::memcmp(want.data(), tb->data, want.size()) == 0, spec.name);
     }

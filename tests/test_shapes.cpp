@@ -167,10 +167,14 @@ TEST_CASE("shapes: the arena grows with the input, not with the sequence") {
   CHECK(big < 8 * small);  // 4x the pixels: roughly linear, never the N^2 attention matrix
 }
 
-TEST_CASE("shapes: the arena planned from the config alone equals the loaded model's") {
+TEST_CASE("shapes: the arena planned from the config alone bounds the loaded models'") {
   for (const char* name : {"tiny-dpt", "tiny-linear"}) {
     CAPTURE(name);
     mut3r::Model& m = load(name);
+    // The Q8_0 conversion: its int8 paths take scratch, which the config-only plan counts.
+    mut3r::Model q8;
+    std::string err;
+    REQUIRE_MESSAGE(q8.load(test::out_dir() + "/" + name + "-q8_0.gguf", &err) == mut3r::Status::ok, err);
     for (auto wh : {std::pair<int, int>{80, 48}, {48, 96}, {112, 16}}) {
       for (int gated = 0; gated < 2; gated++) {
         CAPTURE(wh.first); CAPTURE(wh.second); CAPTURE(gated);
@@ -178,13 +182,24 @@ TEST_CASE("shapes: the arena planned from the config alone equals the loaded mod
         opt.width = wh.first;
         opt.height = wh.second;
         opt.gate.enabled = gated != 0;
-        size_t with_weights = 0, from_config = 0;
-        std::string err;
+        size_t with_weights = 0, with_q8 = 0, from_config = 0;
         REQUIRE_MESSAGE(mut3r::Stream::plan_arena_bytes(m, opt, &with_weights, &err) == mut3r::Status::ok, err);
+        REQUIRE_MESSAGE(mut3r::Stream::plan_arena_bytes(q8, opt, &with_q8, &err) == mut3r::Status::ok, err);
         REQUIRE_MESSAGE(mut3r::Stream::plan_arena_bytes(m.config(), opt, &from_config, &err) == mut3r::Status::ok,
                         err);
         CHECK(with_weights > 0);
-        CHECK(from_config == with_weights);
+        CHECK(with_q8 >= with_weights);
+        CHECK(from_config >= with_q8);
+        if (std::string(name) == "tiny-dpt") CHECK(with_q8 > with_weights);  // the convolutions' scratch
+        // A caller arena of the config-only size runs the Q8_0 model.
+        std::vector<uint64_t> buf(from_config / 8 + 16);
+        opt.arena = reinterpret_cast<void*>((reinterpret_cast<uintptr_t>(buf.data()) + 63) / 64 * 64);
+        opt.arena_size = from_config;
+        mut3r::Stream st;
+        REQUIRE_MESSAGE(st.create(q8, opt, &err) == mut3r::Status::ok, err);
+        std::vector<float> img(size_t(3) * wh.first * wh.second, 0.25f);
+        mut3r::FrameOutputs out;
+        REQUIRE_MESSAGE(st.step(img.data(), &out, &err) == mut3r::Status::ok, err);
       }
     }
   }

@@ -147,7 +147,9 @@ class Stream {
   static Status plan_arena_bytes(const Model& model, const StreamOptions& opt, size_t* bytes,
                                  std::string* err = nullptr);
   // The same from the architecture alone, no weights needed (e.g. released_model_config()):
-  // the arena depends on the shapes only, never on the weight values or their types.
+  // the arena depends on the shapes and on which weights are Q8_0 (their int8 path takes
+  // scratch), never on the values; this plans as if every matrix and convolution were
+  // Q8_0, an upper bound for any file of the architecture.
   static Status plan_arena_bytes(const ModelConfig& cfg, const StreamOptions& opt, size_t* bytes,
                                  std::string* err = nullptr);
 

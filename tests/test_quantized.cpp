@@ -286,6 +286,53 @@ TEST_CASE("engine on any mix: convolution weights stored f16") {
   std::remove(path.c_str());
 }
 
+TEST_CASE("engine on any mix: a Q8_0 convolution must be tap-major") {
+  // One convolution of the f32 DPT model as Q8_0: stored tap-major it loads and runs within
+  // the q8_0 limits; with the PyTorch shape [out, in, k, k] it is no GGUF Q8_0 tensor at all
+  // (the innermost dimension, kx, is not a multiple of 32), which the writer refuses.
+  std::string err;
+  mut3r::GgufFile src;
+  REQUIRE(src.open(model_path("tiny-dpt", ""), &err) == mut3r::Status::ok);
+  mut3r::ModelConfig cfg;
+  REQUIRE(mut3r::config_from_gguf(src, &cfg, &err) == mut3r::Status::ok);
+  const std::string name = "head.dpt_self.scratch.refinenet1.resConfUnit1.conv1.weight";
+  for (int tap_major = 0; tap_major < 2; tap_major++) {
+    CAPTURE(tap_major);
+    mut3r::GgufWriter w;
+    for (const auto& kv : src.values()) w.set(kv.first, kv.second);
+    std::vector<uint8_t> q8;
+    for (const mut3r::TensorSpec& s : mut3r::expected_tensors(cfg)) {
+      const mut3r::GgufTensor* t = src.tensor(s.name);
+      REQUIRE(t);
+      if (s.name != name) {
+        w.add_tensor(t->name, t->type, t->shape, t->data, t->nbytes);
+        continue;
+      }
+      REQUIRE(s.shape[1] % 32 == 0);
+      if (tap_major) {
+        mut3r::encode_tensor(static_cast<const float*>(t->data), s, GgmlType::q8_0, &q8);
+        w.add_tensor(t->name, GgmlType::q8_0, mut3r::stored_shape(s, GgmlType::q8_0), q8.data(), q8.size());
+      } else {
+        q8.resize(size_t(t->numel()) / 32 * 34);
+        mut3r::kernels::encode_q8_0(static_cast<const float*>(t->data), t->numel(), q8.data());
+        w.add_tensor(t->name, GgmlType::q8_0, t->shape, q8.data(), q8.size());
+      }
+    }
+    const std::string path = test::out_dir() + "/tiny-dpt-conv-q8.gguf";
+    if (!tap_major) {
+      CHECK(w.write(path, &err) != mut3r::Status::ok);
+      CHECK(err.find(name) != std::string::npos);
+      continue;
+    }
+    REQUIRE_MESSAGE(w.write(path, &err) == mut3r::Status::ok, err);
+    const RunErrors e = run_against_golden("tiny-dpt", path);
+    CHECK(e.pts_self.mean_rel() > 0);
+    CHECK(e.pts_self.mean_rel() <= 2e-1);
+    CHECK(e.conf_self.mean_rel() <= 5e-2);
+    std::remove(path.c_str());
+  }
+}
+
 TEST_CASE("OutputComparison: deviations on synthetic outputs") {
   const int W = 4, H = 2, HW = W * H;
   std::vector<float> pr(3 * HW), pa(3 * HW), cr(HW, 2.0f), ca(HW, 2.0f);

@@ -20,11 +20,13 @@ size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int
   const size_t T = size_t(std::max(n_threads, 1));
   // Reference: per thread one score row and one running per-key probability sum.
   const size_t generic = T * size_t(n_k) * 2;
-  // Vector variants (blocks of at most 8 queries x 64 keys), per thread: K^T of one head,
-  // the score block, the output block, the block's logits for the probe, padded key bias,
-  // gate and per-key sums, the block maxima (key blocks of at least 4) and alignment slack.
-  const size_t nkp = size_t(n_k) + 64, hd = size_t(head_dim);
-  const size_t simd = T * (nkp * hd + 8 * 64 + 8 * hd + 8 * nkp + 3 * nkp + 8 * (nkp / 4) + 8 * 16);
+  // Vector variants (blocks of at most kAttMaxQueryBlock queries x kAttMaxKeyBlock keys),
+  // per thread: K^T of one head, the score block, the output block, the block's logits for
+  // the probe, padded key bias, gate and per-key sums, the block maxima (key blocks of at
+  // least 4) and alignment slack.
+  const size_t BQ = kAttMaxQueryBlock, BK = kAttMaxKeyBlock;
+  const size_t nkp = size_t(n_k) + BK, hd = size_t(head_dim);
+  const size_t simd = T * (nkp * hd + BQ * BK + BQ * hd + BQ * nkp + 3 * nkp + BQ * (nkp / 4) + 8 * 16);
   return std::max(generic, simd);
 }
 

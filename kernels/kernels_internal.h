@@ -23,6 +23,11 @@ struct BlockQ8_0 {
 };
 static_assert(sizeof(BlockQ8_0) == 34, "Q8_0 block is 34 bytes");
 
+// The vector attention's largest query block (traits ATT_BQ), which its scratch bound
+// (attention_scratch_floats) assumes; key blocks hold 64 keys at most.
+constexpr int kAttMaxQueryBlock = 16;
+constexpr int kAttMaxKeyBlock = 64;
+
 // Threads for a parallel region doing about `work` multiply-adds: tiny ops stay on one thread
 // (waking a team costs more than they do).
 inline int threads_for(double work) { return work < 32768.0 ? 1 : max_threads(); }

@@ -109,6 +109,27 @@ struct Body {
     return half * v * (one + erf);
   }
 
+  // exp(x) for the softmax, where x <= 0 (x - running max; -inf for masked keys): Cephes'
+  // expf (Cody-Waite reduction, degree-6 polynomial, within 2 ulp) without the overflow and
+  // NaN handling xsimd::exp carries, which the softmax never needs; 0 below -87.3.
+  static V exp_nonpos(V x) {
+    using VI = xsimd::batch<int32_t, A>;
+    const V lo(-87.33654f);
+    const auto under = x < lo;
+    x = xsimd::max(x, lo);
+    const V fx = xsimd::nearbyint(x * V(1.44269504088896341f));
+    x = vfma(fx, V(-0.693359375f), x);
+    x = vfma(fx, V(2.12194440e-4f), x);
+    V p = vfma(V(1.9875691500e-4f), x, V(1.3981999507e-3f));
+    p = vfma(p, x, V(8.3334519073e-3f));
+    p = vfma(p, x, V(4.1665795894e-2f));
+    p = vfma(p, x, V(1.6666665459e-1f));
+    p = vfma(p, x, V(5.0000001201e-1f));
+    p = vfma(p, x * x, x + V(1.0f));
+    const VI e = (xsimd::to_int(fx) + VI(127)) << 23;
+    return xsimd::select(under, V(0.0f), p * xsimd::bitwise_cast<V>(e));
+  }
+
   // ---- GEMM micro-kernel: C[R][NR] (+)= A[R][kc] * Bp[kc][NR] ------------------------------
 
   // ACOL: A is column-major (A[r][k] at a[k * lda + r]), as conv_transpose's weights are.
@@ -597,7 +618,7 @@ struct Body {
 
   static void attention(const AttentionArgs& a) {
     const int hd = a.head_dim, nk = a.n_k;
-    if (hd % W != 0 || a.n_q <= 0 || nk <= 0 || BQ > 8 || BK > 64 ||
+    if (hd % W != 0 || a.n_q <= 0 || nk <= 0 || BQ > kAttMaxQueryBlock || BK > kAttMaxKeyBlock ||
         a.n_heads <= 0)
       return attention_generic(a);
     const int nkb = (nk + BK - 1) / BK, nkp = nkb * BK;
@@ -654,11 +675,12 @@ struct Body {
         const int q0 = qb * BQ, nq = std::min(BQ, a.n_q - q0);
         const float* qr[BQ];
         float mrow[BQ], lrow[BQ], alpha[BQ], gq[BQ];
+        V lsum[BQ];  // each row's running sum of exponentials, reduced after the last block
         for (int i = 0; i < BQ; i++) {
           const int qi = q0 + std::min(i, nq - 1);
           qr[i] = a.q + int64_t(qi) * a.ldq + h * hd;
           mrow[i] = -INFINITY;
-          lrow[i] = 0.0f;
+          lsum[i] = V(0.0f);
           gq[i] = a.pair_g ? 1.0f - a.pair_g[qi] : 0.0f;
         }
         std::fill(o, o + BQ * hd, 0.0f);
@@ -685,14 +707,14 @@ struct Body {
             V sum(0.0f);
             const V vm(m);
             for (int v = 0; v < BKV; v++) {
-              V e = xsimd::exp(V::load_aligned(s + i * BK + v * W) - vm);
+              V e = exp_nonpos(V::load_aligned(s + i * BK + v * W) - vm);
               if (pair_mul)
                 e *= xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + key0 + v * W));
               e.store_aligned(s + i * BK + v * W);
               if (probe) e.store_aligned(lg + size_t(i) * nkp + key0 + v * W);
               sum += e;
             }
-            lrow[i] = lrow[i] * alpha[i] + xsimd::hadd(sum);
+            lsum[i] = vfma(lsum[i], V(alpha[i]), sum);
           }
           const int nkv = std::min(BK, nk - key0);
           const float* vb = a.v + int64_t(key0) * a.ldv + h * hd;
@@ -701,6 +723,7 @@ struct Body {
             att_pv_upto<DC>(nc, s, nkv, vb + d0, a.ldv, o + d0, hd, alpha);
           }
         }
+        for (int i = 0; i < nq; i++) lrow[i] = xsimd::hadd(lsum[i]);
         for (int i = 0; i < nq; i++) {
           const float r = (a.row_scale ? a.row_scale[q0 + i] : 1.0f) / lrow[i];
           float* dst = a.out + int64_t(q0 + i) * a.ldo + h * hd;

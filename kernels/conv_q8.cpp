@@ -1,13 +1,13 @@
 // conv2d() with Q8_0 weights: the int8 path of linear() over rows gathered per tap.
 //
 // The weight is tap-major ([Cout][ky][kx][Cin], Cin a multiple of 32), so a Q8_0 block is 32
-// input channels at one tap, and the quantized row of an output pixel is made of whole
-// quantized input pixels: the input is quantized once per pixel (not once per tap: a 3x3
-// convolution would quantize every value nine times), then each chunk of output pixels
-// copies the pixels under its taps (zero blocks, scale 0, in the padding), multiplies them
-// with the active variant's int8 GEMM into [pixels, Cout], and stores that transposed into
-// the channel planes with the ReLU and residual. The variant's own quantizer writes the
-// rows, in its representation (the VNNI paths keep q + 128).
+// input channels at one tap, and the row of an output pixel is made of whole quantized input
+// pixels: the input is quantized once per pixel (not once per tap: a 3x3 convolution would
+// quantize every value nine times), then each chunk of output pixels copies the blocks of
+// the pixels under its taps (zero blocks, scale 0, in the padding). The GEMM takes the weights
+// as its activation side and the gathered pixels as its weight side, so that it writes
+// [Cout, pixels] straight into the channel planes, with the bias, ReLU and residual in its
+// tile epilogue. The active variant's own quantizer, weight conversion and GEMM run it.
 #include <algorithm>
 #include <cstring>
 
@@ -19,17 +19,17 @@ namespace kernels {
 namespace {
 
 constexpr int64_t kChunkPixels = 1024;  // output pixels per GEMM call
-constexpr int64_t kQuantPixels = 16;   // input pixels transposed and quantized at a time
+constexpr int64_t kQuantPixels = 16;    // input pixels transposed and quantized at a time
 
 size_t align64(size_t n) { return (n + 63) / 64 * 64; }
 
-// Scratch: the quantized input [in pixels][Cin] (+ scales), the gathered rows of one chunk
-// [chunk][k*k*Cin] (+ scales), the chunk's GEMM output [chunk][Cout], and per thread the
-// transposition buffer [kQuantPixels][Cin] of the quantizer.
+// Scratch: the weights as quantized activations [Cout][K] (+ scales), the quantized input
+// [in pixels][Cin / 32 blocks], the gathered rows of one chunk [chunk][K / 32 blocks], and per
+// thread the transposition buffer [kQuantPixels][Cin] of the quantizer.
 struct Plan {
   int64_t in_pix, K, chunk;
-  size_t in_bytes, rows_bytes, y_bytes, tr_bytes;
-  size_t total() const { return in_bytes + rows_bytes + y_bytes + tr_bytes; }
+  size_t w_bytes, in_bytes, rows_bytes, tr_bytes;
+  size_t total() const { return w_bytes + in_bytes + rows_bytes + tr_bytes; }
 };
 
 Plan plan_of(const Conv2dArgs& a) {
@@ -37,9 +37,9 @@ Plan plan_of(const Conv2dArgs& a) {
   p.in_pix = int64_t(a.h_in) * a.w_in;
   p.K = int64_t(a.k) * a.k * a.c_in;
   p.chunk = std::min<int64_t>(kChunkPixels, int64_t(a.h_out) * a.w_out);
-  p.in_bytes = align64(q8_act_bytes(p.in_pix, a.c_in));
-  p.rows_bytes = align64(q8_act_bytes(p.chunk, p.K));
-  p.y_bytes = align64(size_t(p.chunk) * size_t(a.c_out) * sizeof(float));
+  p.w_bytes = align64(q8_act_bytes(a.c_out, p.K));
+  p.in_bytes = align64(size_t(p.in_pix) * size_t(a.c_in / kQ8Block) * sizeof(BlockQ8_0));
+  p.rows_bytes = align64(size_t(p.chunk) * size_t(p.K / kQ8Block) * sizeof(BlockQ8_0));
   p.tr_bytes = align64(size_t(kQuantPixels) * size_t(a.c_in) * sizeof(float)) * size_t(max_threads());
   return p;
 }
@@ -53,22 +53,30 @@ bool int8_path_applies(const Conv2dArgs& a) {
 void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
   const Plan p = plan_of(a);
   const int Cin = a.c_in, k = a.k, s = a.stride, nbc = Cin / kQ8Block;
-  const int64_t HWo = int64_t(a.h_out) * a.w_out;
+  const int64_t HWo = int64_t(a.h_out) * a.w_out, nbk = p.K / kQ8Block;
   const int64_t in_plane = a.in_plane ? a.in_plane : p.in_pix;
   const int64_t out_plane = a.out_plane ? a.out_plane : HWo;
   const int row_shift = a.out_row0 * s - a.in_row0;  // output row y -> band row y*s + shift
   uint8_t* base = static_cast<uint8_t*>(a.scratch);
-  const Q8Act qin = q8_act_view(base, p.in_pix, Cin);
-  uint8_t* rows_mem = base + p.in_bytes;
-  float* y = reinterpret_cast<float*>(rows_mem + p.rows_bytes);
-  float* tr_all = reinterpret_cast<float*>(rows_mem + p.rows_bytes + p.y_bytes);
+  const Q8Act wa = q8_act_view(base, a.c_out, p.K);
+  BlockQ8_0* qin = reinterpret_cast<BlockQ8_0*>(base + p.w_bytes);
+  BlockQ8_0* rows = reinterpret_cast<BlockQ8_0*>(base + p.w_bytes + p.in_bytes);
+  float* tr_all = reinterpret_cast<float*>(base + p.w_bytes + p.in_bytes + p.rows_bytes);
   const size_t tr_stride = p.tr_bytes / size_t(max_threads()) / sizeof(float);
 
-  // 1. Each input pixel's channels to Q8_0 blocks (ReLU first if asked).
+  // 1. The weights as the GEMM's activation side; each input pixel's channels to Q8_0 blocks
+  //    (ReLU first if asked).
   const int64_t nq = (p.in_pix + kQuantPixels - 1) / kQuantPixels;
-#pragma omp parallel num_threads(threads_for(double(p.in_pix) * Cin * 8))
+#pragma omp parallel num_threads(threads_for(double(p.in_pix + a.c_out) * p.K))
   {
-    float* tr = tr_all + size_t(team_id()) * tr_stride;
+    const int t = team_id(), nt = team_size();
+    int64_t lo, hi;
+    split_range(a.c_out, t, nt, 1, &lo, &hi);
+    Q8Act wr = wa;
+    wr.q += lo * wa.Kp;
+    wr.d += lo * nbk;
+    isa.q8_act_from_blocks(static_cast<const BlockQ8_0*>(a.weight.data) + lo * nbk, hi - lo, nbk, wr);
+    float* tr = tr_all + size_t(t) * tr_stride;
 #pragma omp for schedule(static)
     for (int64_t g = 0; g < nq; g++) {
       const int64_t p0 = g * kQuantPixels, np = std::min(kQuantPixels, p.in_pix - p0);
@@ -77,52 +85,37 @@ void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
         for (int64_t i = 0; i < np; i++)
           tr[i * Cin + ci] = a.relu_input ? std::max(src[i], 0.0f) : src[i];
       }
-      Q8Act dst = qin;
-      dst.q += p0 * Cin;
-      dst.d += p0 * nbc;
-      isa.q8_quantize(tr, np, Cin, dst);
+      isa.q8_quantize_blocks(tr, np, Cin, nbc, qin + p0 * nbc);
     }
   }
 
-  // 2. Chunks of output pixels: gather, multiply, store transposed.
+  // 2. Chunks of output pixels: gather their rows, multiply into the output planes.
+  Epi e;
+  e.bias_row = a.bias;
+  e.relu = a.relu_output;
+  e.ldr = HWo;
   for (int64_t c0 = 0; c0 < HWo; c0 += p.chunk) {
     const int64_t nc = std::min(p.chunk, HWo - c0);
-    const Q8Act rows = q8_act_view(rows_mem, nc, p.K);
-    const int64_t rb = p.K / kQ8Block;  // blocks per gathered row
 #pragma omp parallel for schedule(static) num_threads(threads_for(double(nc) * p.K * 4))
     for (int64_t i = 0; i < nc; i++) {
       const int64_t pix = c0 + i;
       const int oy = int(pix / a.w_out), ox = int(pix % a.w_out);
-      int8_t* q = rows.q + i * rows.Kp;
-      float* d = rows.d + i * rb;
+      BlockQ8_0* row = rows + i * nbk;
       for (int ky = 0; ky < k; ky++) {
         const int iy = oy * s + row_shift - a.pad + ky;
         for (int kx = 0; kx < k; kx++) {
           const int ix = ox * s - a.pad + kx;
-          const int tap = ky * k + kx;
-          if (iy < 0 || iy >= a.h_in || ix < 0 || ix >= a.w_in) {
-            std::memset(q + int64_t(tap) * Cin, 0, size_t(Cin));
-            for (int b = 0; b < nbc; b++) d[tap * nbc + b] = 0.0f;
-            continue;
-          }
-          const int64_t src = int64_t(iy) * a.w_in + ix;
-          std::memcpy(q + int64_t(tap) * Cin, qin.q + src * Cin, size_t(Cin));
-          std::memcpy(d + tap * nbc, qin.d + src * nbc, sizeof(float) * size_t(nbc));
+          BlockQ8_0* dst = row + (ky * k + kx) * nbc;
+          if (iy < 0 || iy >= a.h_in || ix < 0 || ix >= a.w_in)
+            std::memset(dst, 0, sizeof(BlockQ8_0) * size_t(nbc));  // scale 0
+          else
+            std::memcpy(dst, qin + (int64_t(iy) * a.w_in + ix) * nbc, sizeof(BlockQ8_0) * size_t(nbc));
         }
       }
     }
-    isa.q8_linear_quantized(rows, nc, a.weight, a.bias, y, a.c_out, Epilogue::none);
-#pragma omp parallel for schedule(static) num_threads(threads_for(double(nc) * a.c_out * 4))
-    for (int co = 0; co < a.c_out; co++) {
-      float* out = a.out + int64_t(co) * out_plane + c0;
-      const float* res = a.residual ? a.residual + int64_t(co) * HWo + c0 : nullptr;
-      for (int64_t i = 0; i < nc; i++) {
-        float v = y[i * a.c_out + co];
-        if (a.relu_output) v = std::max(v, 0.0f);
-        if (res) v += res[i];
-        out[i] = v;
-      }
-    }
+    const Matrix pixels{WeightType::q8_0, rows, nc, p.K};
+    e.res = a.residual ? a.residual + c0 : nullptr;
+    isa.q8_gemm(wa, a.c_out, pixels, e, false, a.out + c0, out_plane);
   }
 }
 

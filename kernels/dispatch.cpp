@@ -106,8 +106,8 @@ const IsaTable& isa_table_generic() {
       silu_generic,       rope2d_generic,
       conv_transpose_k_eq_s_generic, upsample2x_bilinear_ac_generic,
       "scalar",           peak_f32_generic,
-      peak_int8_generic,  q8_quantize_generic,
-      q8_linear_generic,
+      peak_int8_generic,  q8_quantize_blocks_generic,
+      q8_act_from_blocks_generic, q8_gemm_generic,
   };
   return t;
 }

@@ -11,7 +11,7 @@ namespace {
 
 void q8_linear_neon(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                     float* y, int64_t ldy, Epilogue ep, void* scratch) {
-  Q8Gemm<Q8NeonWiden, LinearEpi<Body<TraitsNeon>>>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
+  Q8Gemm<Q8NeonWiden, Body<TraitsNeon>>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
 }
 
 }  // namespace
@@ -24,10 +24,11 @@ const IsaTable* isa_table_neon() {
   if (!(f.neon && f.vfpv4)) return nullptr;
   static const IsaTable t = [] {
     IsaTable r = Body<TraitsNeon>::table("neon", "neon-widening");
-    using G = Q8Gemm<Q8NeonWiden, LinearEpi<Body<TraitsNeon>>>;
+    using G = Q8Gemm<Q8NeonWiden, Body<TraitsNeon>>;
     r.peak_int8_gops = &G::peak;
-    r.q8_quantize = &G::quantize;
-    r.q8_linear_quantized = &G::linear_quantized;
+    r.q8_quantize_blocks = &G::quantize_blocks;
+    r.q8_act_from_blocks = &G::act_from_blocks;
+    r.q8_gemm = &G::gemm;
     return r;
   }();
   return &t;

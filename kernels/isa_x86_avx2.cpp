@@ -12,9 +12,10 @@ namespace kernels {
 void q8_linear_avxvnni(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                        float* y, int64_t ldy, Epilogue ep, void* scratch);
 double q8_peak_avxvnni(int threads);
-void q8_quantize_avxvnni(const float* x, int64_t M, int64_t ldx, const Q8Act& a);
-void q8_linear_quantized_avxvnni(const Q8Act& a, int64_t M, const Matrix& W, const float* bias,
-                                 float* y, int64_t ldy, Epilogue ep);
+void q8_quantize_blocks_avxvnni(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out);
+void q8_act_from_blocks_avxvnni(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
+void q8_gemm_avxvnni(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c, float* c,
+                     int64_t ldc);
 
 namespace {
 
@@ -42,7 +43,7 @@ using BodyAvx2 = Body<TraitsAvx2>;
 void q8_linear_avx2(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                     float* y, int64_t ldy, Epilogue ep, void* scratch) {
   if (cpu().avxvnni) return q8_linear_avxvnni(x, M, ldx, W, bias, y, ldy, ep, scratch);
-  Q8Gemm<Q8Avx2Madd, LinearEpi<BodyAvx2>>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
+  Q8Gemm<Q8Avx2Madd, BodyAvx2>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
 }
 
 }  // namespace
@@ -52,10 +53,11 @@ const IsaTable* isa_table_avx2() {
   if (!(f.avx2 && f.fma && f.f16c)) return nullptr;
   static const IsaTable t = [&f] {
     IsaTable r = BodyAvx2::table("avx2", f.avxvnni ? "avx-vnni" : "avx2-maddubs");
-    using G = Q8Gemm<Q8Avx2Madd, LinearEpi<BodyAvx2>>;
+    using G = Q8Gemm<Q8Avx2Madd, BodyAvx2>;
     r.peak_int8_gops = f.avxvnni ? &q8_peak_avxvnni : &G::peak;
-    r.q8_quantize = f.avxvnni ? &q8_quantize_avxvnni : &G::quantize;
-    r.q8_linear_quantized = f.avxvnni ? &q8_linear_quantized_avxvnni : &G::linear_quantized;
+    r.q8_quantize_blocks = f.avxvnni ? &q8_quantize_blocks_avxvnni : &G::quantize_blocks;
+    r.q8_act_from_blocks = f.avxvnni ? &q8_act_from_blocks_avxvnni : &G::act_from_blocks;
+    r.q8_gemm = f.avxvnni ? &q8_gemm_avxvnni : &G::gemm;
     return r;
   }();
   return &t;

@@ -34,7 +34,7 @@ using BodyAvx512 = Body<TraitsAvx512>;
 
 void q8_linear_avx512(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                       float* y, int64_t ldy, Epilogue ep, void* scratch) {
-  Q8Gemm<Q8Avx512Vnni, LinearEpi<BodyAvx512>>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
+  Q8Gemm<Q8Avx512Vnni, BodyAvx512>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
 }
 
 }  // namespace
@@ -45,10 +45,11 @@ const IsaTable* isa_table_avx512() {
     return nullptr;
   static const IsaTable t = [] {
     IsaTable r = BodyAvx512::table("avx512", "avx512-vnni");
-    using G = Q8Gemm<Q8Avx512Vnni, LinearEpi<BodyAvx512>>;
+    using G = Q8Gemm<Q8Avx512Vnni, BodyAvx512>;
     r.peak_int8_gops = &G::peak;
-    r.q8_quantize = &G::quantize;
-    r.q8_linear_quantized = &G::linear_quantized;
+    r.q8_quantize_blocks = &G::quantize_blocks;
+    r.q8_act_from_blocks = &G::act_from_blocks;
+    r.q8_gemm = &G::gemm;
     return r;
   }();
   return &t;

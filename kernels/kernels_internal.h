@@ -1,6 +1,7 @@
 // Declarations shared by the kernel implementations (not part of the public kernel API).
 #pragma once
 
+#include <algorithm>
 #include <cstdint>
 
 #include "kernels.h"
@@ -22,6 +23,16 @@ struct BlockQ8_0 {
   int8_t qs[kQ8Block];
 };
 static_assert(sizeof(BlockQ8_0) == 34, "Q8_0 block is 34 bytes");
+
+// What happens to a GEMM's C after the last K block: v = C + bias; relu; gelu; + res.
+struct Epi {
+  const float* bias_col = nullptr;  // per output column
+  const float* bias_row = nullptr;  // per output row
+  bool relu = false;
+  bool gelu = false;
+  const float* res = nullptr;  // same layout as C, leading dimension ldr
+  int64_t ldr = 0;
+};
 
 // The vector attention's largest query block (traits ATT_BQ), which its scratch bound
 // (attention_scratch_floats) assumes; key blocks hold 64 keys at most.
@@ -48,6 +59,13 @@ inline int team_size() {
 #else
   return 1;
 #endif
+}
+// Contiguous share `t` of `n` items split over `nt` parts, aligned to `align`.
+inline void split_range(int64_t n, int t, int nt, int64_t align, int64_t* lo, int64_t* hi) {
+  const int64_t units = (n + align - 1) / align;
+  const int64_t u0 = units * t / nt, u1 = units * (t + 1) / nt;
+  *lo = std::min(n, u0 * align);
+  *hi = std::min(n, u1 * align);
 }
 }  // namespace
 
@@ -88,8 +106,11 @@ Q8Act q8_act_view(void* scratch, int64_t M, int64_t K);
 void q8_quantize_rows_generic(const float* x, int64_t M, int64_t ldx, int64_t K, const Q8Act& a);
 void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* bias, float* y,
                        int64_t ldy, Epilogue ep);
-// The generic variant's IsaTable::q8_quantize (one thread; q8_linear_generic is the other).
-void q8_quantize_generic(const float* x, int64_t M, int64_t ldx, const Q8Act& a);
+// The generic variant's IsaTable::q8_quantize_blocks, q8_act_from_blocks and q8_gemm.
+void q8_quantize_blocks_generic(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out);
+void q8_act_from_blocks_generic(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
+void q8_gemm_generic(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c,
+                     float* c, int64_t ldc);
 
 // --- dispatch --------------------------------------------------------------------------------
 
@@ -118,13 +139,19 @@ struct IsaTable {
   // dot-product instruction (GOP/s, 2 per multiply-add), over `threads` threads.
   double (*peak_f32_gflops)(int threads);
   double (*peak_int8_gops)(int threads);
-  // The int8 path of linear() in two halves, for the convolution, which gathers quantized
-  // rows per tap. q8_quantize (one thread) writes M rows of a.Kp values (a multiple of 32)
-  // into `a` in this variant's representation (the VNNI paths store q + 128);
-  // q8_linear_quantized multiplies rows quantized so (a.Kp == W.cols). Always set as a pair.
-  void (*q8_quantize)(const float* x, int64_t M, int64_t ldx, const Q8Act& a);
-  void (*q8_linear_quantized)(const Q8Act& a, int64_t M, const Matrix& W, const float* bias,
-                              float* y, int64_t ldy, Epilogue ep);
+  // The int8 path's pieces, for the convolution (conv_q8.cpp), which multiplies its Q8_0
+  // weights as the activation side by the input pixels, quantized once and gathered per tap,
+  // as the weight side, so that the GEMM's output is already [Cout, pixels]:
+  //  - q8_quantize_blocks (one thread): M rows of nbk * 32 floats to Q8_0 blocks, by this
+  //    variant's quantizer (the same q and scales as quantizing activations; the scale stored
+  //    as fp16 as in any Q8_0 tensor);
+  //  - q8_act_from_blocks (one thread): Q8_0 rows as quantized activations, in this variant's
+  //    representation (the VNNI paths store q + 128);
+  //  - q8_gemm: C[M, W.rows] = epilogue(a . W^T), C starting from its contents if load_c.
+  void (*q8_quantize_blocks)(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out);
+  void (*q8_act_from_blocks)(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
+  void (*q8_gemm)(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c, float* c,
+                  int64_t ldc);
 };
 
 const IsaTable& active_isa();

@@ -155,12 +155,33 @@ void encode_q8_0(const float* x, int64_t n, void* out) {
   }
 }
 
-void q8_quantize_generic(const float* x, int64_t M, int64_t ldx, const Q8Act& a) {
-  q8_quantize_rows_generic(x, M, ldx, a.Kp, a);
+void q8_quantize_blocks_generic(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out) {
+  constexpr int64_t CH = 64;  // blocks per pass through a stack buffer
+  int8_t q[CH * kQ8Block];
+  float d[CH];
+  for (int64_t m = 0; m < M; m++)
+    for (int64_t b0 = 0; b0 < nbk; b0 += CH) {
+      const int64_t nb = std::min(CH, nbk - b0);
+      const Q8Act a{q, d, nb * kQ8Block};
+      q8_quantize_rows_generic(x + m * ldx + b0 * kQ8Block, 1, 0, nb * kQ8Block, a);
+      for (int64_t b = 0; b < nb; b++) {
+        BlockQ8_0& o = out[m * nbk + b0 + b];
+        o.d = fp32_to_fp16_bits(d[b]);
+        std::memcpy(o.qs, q + b * kQ8Block, kQ8Block);
+      }
+    }
 }
 
-void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* bias, float* y,
-                       int64_t ldy, Epilogue ep) {
+void q8_act_from_blocks_generic(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a) {
+  for (int64_t m = 0; m < M; m++)
+    for (int64_t b = 0; b < nbk; b++) {
+      a.d[m * nbk + b] = fp16_bits_to_fp32(w[m * nbk + b].d);
+      std::memcpy(a.q + m * a.Kp + b * kQ8Block, w[m * nbk + b].qs, kQ8Block);
+    }
+}
+
+void q8_gemm_generic(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c,
+                     float* c, int64_t ldc) {
   const int64_t N = W.rows, nb = W.cols / kQ8Block;
   const BlockQ8_0* wb = static_cast<const BlockQ8_0*>(W.data);
 #pragma omp parallel for collapse(2) schedule(static) num_threads(threads_for(double(M) * N * W.cols))
@@ -175,10 +196,24 @@ void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* 
         for (int j = 0; j < kQ8Block; j++) s += int32_t(q[b * kQ8Block + j]) * int32_t(w.qs[j]);
         acc += float(s) * (d[b] * fp16_bits_to_fp32(w.d));
       }
-      if (bias) acc += bias[n];
-      store_epilogue(y + m * ldy + n, acc, ep);
+      if (e.bias_row) acc += e.bias_row[m];
+      if (e.bias_col) acc += e.bias_col[n];
+      float& y = c[m * ldc + n];
+      float v = load_c ? y + acc : acc;
+      if (e.relu) v = std::max(v, 0.0f);
+      if (e.gelu) v = gelu_erf(v);
+      if (e.res) v += e.res[m * e.ldr + n];
+      y = v;
     }
   }
+}
+
+void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* bias, float* y,
+                       int64_t ldy, Epilogue ep) {
+  Epi e;
+  e.bias_col = bias;
+  e.gelu = ep == Epilogue::gelu;
+  q8_gemm_generic(a, M, W, e, ep == Epilogue::residual, y, ldy);
 }
 
 }  // namespace kernels

@@ -30,21 +30,9 @@ namespace mut3r {
 namespace kernels {
 namespace {
 
-// Epilogue of the int8 path: the f32 body's (bias per column, GELU); residual is handled by
-// starting from y.
-template <class B>
-struct LinearEpi {
-  const float* bias;
-  bool gelu;
-  void operator()(float* c, int64_t ldc, int rows, int cols, int64_t m0, int64_t n0) const {
-    Epi e;
-    e.bias_col = bias;
-    e.gelu = gelu;
-    B::epilogue(c, ldc, rows, cols, e, m0, n0);
-  }
-};
-
-template <class P, class EpiFn>
+// P: the dot-product policy; B: the f32 body of the same variant, whose tile epilogue (bias,
+// ReLU, GELU, residual) the int8 path applies.
+template <class P, class B>
 struct Q8Gemm {
   static constexpr int MR = P::MR, NRV = P::NRV, L = P::LANES, NR = NRV * L, KCB = P::KCB;
   using VI = typename P::VI;
@@ -208,26 +196,51 @@ struct Q8Gemm {
   static void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                      float* y, int64_t ldy, Epilogue ep, void* scratch) {
     if (W.cols % kQ8Block != 0) return linear_generic(x, M, ldx, W, bias, y, ldy, ep, scratch);
-    run(x, M, ldx, q8_act_view(scratch, M, W.cols), W, bias, y, ldy, ep);
+    Epi e;
+    e.bias_col = bias;
+    e.gelu = ep == Epilogue::gelu;
+    run(x, M, ldx, q8_act_view(scratch, M, W.cols), W, e, ep == Epilogue::residual, y, ldy);
   }
 
-  // The two halves of linear(), for callers that build the quantized rows themselves (the
-  // convolution gathers them per tap), see IsaTable::q8_quantize: quantize() (one thread)
-  // writes M rows of a.Kp values into `a` in this policy's representation;
-  // linear_quantized() multiplies rows quantized so (a.Kp == W.cols).
-  static void quantize(const float* x, int64_t M, int64_t ldx, const Q8Act& a) {
-    const int64_t nbk = a.Kp / kQ8Block;
-    for (int64_t m = 0; m < M; m++) quantize_row(x + m * ldx, nbk, a.q + m * a.Kp, a.d + m * nbk);
+  // The pieces the convolution uses (IsaTable::q8_quantize_blocks, q8_act_from_blocks,
+  // q8_gemm). quantize_blocks (one thread): rows of floats to Q8_0 blocks, with this policy's
+  // quantizer (so the same q and scale as an activation row; the scale then stored as fp16).
+  static void quantize_blocks(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out) {
+    constexpr int CH = 64;
+    alignas(64) int8_t q[CH * kQ8Block];
+    alignas(64) float d[CH];
+    for (int64_t m = 0; m < M; m++) {
+      for (int64_t b0 = 0; b0 < nbk; b0 += CH) {
+        const int nb = int(std::min<int64_t>(CH, nbk - b0));
+        quantize_row(x + m * ldx + b0 * kQ8Block, nb, q, d);
+        BlockQ8_0* o = out + m * nbk + b0;
+        for (int b = 0; b < nb; b++) {
+          o[b].d = fp32_to_fp16_bits(d[b]);
+          for (int j = 0; j < kQ8Block; j++)
+            o[b].qs[j] = int8_t(P::OFFSET ? q[b * kQ8Block + j] ^ 0x80 : q[b * kQ8Block + j]);
+        }
+      }
+    }
   }
-  static void linear_quantized(const Q8Act& a, int64_t M, const Matrix& W, const float* bias,
-                               float* y, int64_t ldy, Epilogue ep) {
-    run(nullptr, M, 0, a, W, bias, y, ldy, ep);
+  // Q8_0 rows as quantized activations (one thread), in this policy's representation.
+  static void act_from_blocks(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a) {
+    for (int64_t m = 0; m < M; m++)
+      for (int64_t b = 0; b < nbk; b++) {
+        const BlockQ8_0& blk = w[m * nbk + b];
+        a.d[m * nbk + b] = fp16_bits_to_fp32(blk.d);
+        int8_t* q = a.q + m * a.Kp + b * kQ8Block;
+        for (int j = 0; j < kQ8Block; j++) q[j] = int8_t(P::OFFSET ? blk.qs[j] ^ 0x80 : blk.qs[j]);
+      }
+  }
+  // C = epilogue(a . W^T), from C's contents if load_c.
+  static void gemm(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c, float* c,
+                   int64_t ldc) {
+    run(nullptr, M, 0, a, W, e, load_c, c, ldc);
   }
 
   // x null: qa already holds the quantized rows.
   static void run(const float* x, int64_t M, int64_t ldx, const Q8Act& qa, const Matrix& W,
-                  const float* bias, float* y, int64_t ldy, Epilogue ep) {
-    const EpiFn epi{bias, ep == Epilogue::gelu};
+                  const Epi& e, bool load_c, float* y, int64_t ldy) {
     const int64_t N = W.rows, K = W.cols;
     const int64_t nbk = K / kQ8Block;
     const BlockQ8_0* w = static_cast<const BlockQ8_0*>(W.data);
@@ -259,7 +272,7 @@ struct Q8Gemm {
       for (int kb = 0; kb < nkb; kb++) {
         const int64_t b0 = int64_t(kb) * kcb;
         const int nb = int(std::min<int64_t>(kcb, nbk - b0));
-        const bool load = kb > 0 || ep == Epilogue::residual, last = kb == nkb - 1;
+        const bool load = kb > 0 || load_c, last = kb == nkb - 1;
         for (int64_t n0 = n_lo; n0 < n_hi; n0 += NR) {
           const int nc = int(std::min<int64_t>(NR, n_hi - n0));
           const int nv = (nc + L - 1) / L;
@@ -277,7 +290,7 @@ struct Q8Gemm {
               ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, tmp, NR, load);
               for (int r = 0; r < rows; r++) std::memcpy(ct + r * ldy, tmp + r * NR, sizeof(float) * nc);
             }
-            if (last) epi(ct, ldy, rows, nc, m0, n0);
+            if (last) B::epilogue(ct, ldy, rows, nc, e, m0, n0);
           }
         }
       }

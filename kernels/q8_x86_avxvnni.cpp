@@ -29,20 +29,24 @@ struct TraitsAvxVnni {  // only the epilogue of the body is used here
 
 void q8_linear_avxvnni(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                        float* y, int64_t ldy, Epilogue ep, void* scratch) {
-  Q8Gemm<Q8AvxVnni, LinearEpi<Body<TraitsAvxVnni>>>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
+  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
 }
 
-void q8_quantize_avxvnni(const float* x, int64_t M, int64_t ldx, const Q8Act& a) {
-  Q8Gemm<Q8AvxVnni, LinearEpi<Body<TraitsAvxVnni>>>::quantize(x, M, ldx, a);
+void q8_quantize_blocks_avxvnni(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out) {
+  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::quantize_blocks(x, M, ldx, nbk, out);
 }
 
-void q8_linear_quantized_avxvnni(const Q8Act& a, int64_t M, const Matrix& W, const float* bias,
-                                 float* y, int64_t ldy, Epilogue ep) {
-  Q8Gemm<Q8AvxVnni, LinearEpi<Body<TraitsAvxVnni>>>::linear_quantized(a, M, W, bias, y, ldy, ep);
+void q8_act_from_blocks_avxvnni(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a) {
+  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::act_from_blocks(w, M, nbk, a);
+}
+
+void q8_gemm_avxvnni(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c, float* c,
+                     int64_t ldc) {
+  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::gemm(a, M, W, e, load_c, c, ldc);
 }
 
 double q8_peak_avxvnni(int threads) {
-  return Q8Gemm<Q8AvxVnni, LinearEpi<Body<TraitsAvxVnni>>>::peak(threads);
+  return Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::peak(threads);
 }
 
 }  // namespace kernels

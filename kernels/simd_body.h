@@ -36,23 +36,7 @@ namespace mut3r {
 namespace kernels {
 namespace {
 
-// Contiguous share `t` of `n` items split over `nt` parts, aligned to `align`.
-inline void split_range(int64_t n, int t, int nt, int64_t align, int64_t* lo, int64_t* hi) {
-  const int64_t units = (n + align - 1) / align;
-  const int64_t u0 = units * t / nt, u1 = units * (t + 1) / nt;
-  *lo = std::min(n, u0 * align);
-  *hi = std::min(n, u1 * align);
-}
 
-// What happens to C after the last K block: v = C + bias; relu; gelu; + res.
-struct Epi {
-  const float* bias_col = nullptr;  // per output column
-  const float* bias_row = nullptr;  // per output row
-  bool relu = false;
-  bool gelu = false;
-  const float* res = nullptr;  // same layout as C, leading dimension ldr
-  int64_t ldr = 0;
-};
 
 // Fused multiply-add a * b + c. xsimd 8.1 has no AVX-512 overload (its generic fallback is a
 // multiply and an add, which -ffp-contract=off keeps apart), so AVX-512 gets the intrinsic.

@@ -141,5 +141,11 @@ void upsample2x_bilinear_ac_generic(const Upsample2xArgs& a) {
   }
 }
 
+void transpose_generic(const float* src, int64_t rows, int64_t cols, int64_t lds, float* dst,
+                       int64_t ldd) {
+  for (int64_t r = 0; r < rows; r++)
+    for (int64_t c = 0; c < cols; c++) dst[c * ldd + r] = src[r * lds + c];
+}
+
 }  // namespace kernels
 }  // namespace mut3r

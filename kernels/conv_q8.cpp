@@ -80,11 +80,9 @@ void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
 #pragma omp for schedule(static)
     for (int64_t g = 0; g < nq; g++) {
       const int64_t p0 = g * kQuantPixels, np = std::min(kQuantPixels, p.in_pix - p0);
-      for (int ci = 0; ci < Cin; ci++) {
-        const float* src = a.in + int64_t(ci) * in_plane + p0;
-        for (int64_t i = 0; i < np; i++)
-          tr[i * Cin + ci] = a.relu_input ? std::max(src[i], 0.0f) : src[i];
-      }
+      isa.transpose(a.in + p0, Cin, np, in_plane, tr, Cin);  // [Cin][np] -> [np][Cin]
+      if (a.relu_input)
+        for (int64_t i = 0; i < np * Cin; i++) tr[i] = std::max(tr[i], 0.0f);
       isa.q8_quantize_blocks(tr, np, Cin, nbc, qin + p0 * nbc);
     }
   }

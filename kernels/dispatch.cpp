@@ -105,6 +105,7 @@ const IsaTable& isa_table_generic() {
       layernorm_generic,  gelu_generic,
       silu_generic,       rope2d_generic,
       conv_transpose_k_eq_s_generic, upsample2x_bilinear_ac_generic,
+      transpose_generic,
       "scalar",           peak_f32_generic,
       peak_int8_generic,  q8_quantize_blocks_generic,
       q8_act_from_blocks_generic, q8_gemm_generic,
@@ -321,6 +322,10 @@ void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float*
 }
 
 void upsample2x_bilinear_ac(const Upsample2xArgs& a) { active_isa().upsample2x_bilinear_ac(a); }
+
+void transpose(const float* src, int64_t rows, int64_t cols, int64_t lds, float* dst, int64_t ldd) {
+  active_isa().transpose(src, rows, cols, lds, dst, ldd);
+}
 
 void upsample2x_bilinear_ac(const float* in, int C, int h, int w, float* out) {
   Upsample2xArgs a;

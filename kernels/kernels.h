@@ -168,6 +168,11 @@ void upsample2x_ac_input_rows(int h, int out_row0, int out_row1, int* lo, int* h
 
 // --- misc ---------------------------------------------------------------------------------
 
+// dst[c * ldd + r] = src[r * lds + c] for r < rows, c < cols (not in place): token rows to
+// channel planes and back.
+void transpose(const float* src, int64_t rows, int64_t cols, int64_t lds, float* dst,
+               int64_t ldd);
+
 float fp16_round(float x);   // float -> IEEE half (round to nearest even) -> float
 int max_threads();           // threads the kernels use
 void set_threads(int n);     // 0 = OpenMP default

@@ -88,6 +88,8 @@ void conv2d_generic(const Conv2dArgs& a);
 void conv_transpose_k_eq_s_generic(const float* in, int c_in, int h, int w, const float* weight,
                                    const float* bias, int c_out, int k, float* out);
 void upsample2x_bilinear_ac_generic(const Upsample2xArgs& a);
+void transpose_generic(const float* src, int64_t rows, int64_t cols, int64_t lds, float* dst,
+                       int64_t ldd);
 
 // --- Q8_0 activations ------------------------------------------------------------------------
 //
@@ -131,6 +133,8 @@ struct IsaTable {
   void (*conv_transpose_k_eq_s)(const float* in, int c_in, int h, int w, const float* weight,
                                 const float* bias, int c_out, int k, float* out);
   void (*upsample2x_bilinear_ac)(const Upsample2xArgs& a);
+  void (*transpose)(const float* src, int64_t rows, int64_t cols, int64_t lds, float* dst,
+                    int64_t ldd);
   // Name of the int8 dot-product path ("scalar", "avx512-vnni", "avx-vnni", "avx2-maddubs",
   // "neon-widening", "neon-sdot").
   const char* int8_path;

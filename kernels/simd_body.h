@@ -502,6 +502,20 @@ struct Body {
     }
   }
 
+  // dst[c][r] = src[r][c] in TT x TT tiles (the traits' register transpose), edges scalar.
+  static void transpose(const float* src, int64_t rows, int64_t cols, int64_t lds, float* dst,
+                        int64_t ldd) {
+    int64_t r = 0;
+    for (; r + TT <= rows; r += TT) {
+      int64_t c = 0;
+      for (; c + TT <= cols; c += TT) Tr::transpose_f32(src + r * lds + c, lds, dst + c * ldd + r, ldd);
+      for (; c < cols; c++)
+        for (int i = 0; i < TT; i++) dst[c * ldd + r + i] = src[(r + i) * lds + c];
+    }
+    for (; r < rows; r++)
+      for (int64_t c = 0; c < cols; c++) dst[c * ldd + r] = src[r * lds + c];
+  }
+
   static void upsample2x_bilinear_ac(const Upsample2xArgs& a) {
     const int C = a.C, h = a.h, w = a.w, Ho = 2 * h, Wo = 2 * w;
     if (Wo > 8192 || h <= 0 || w <= 0) return upsample2x_bilinear_ac_generic(a);
@@ -925,6 +939,7 @@ struct Body {
     t.conv_transpose_k_eq_s = conv_transpose_k_eq_s;
     t.rope2d = rope2d;
     t.upsample2x_bilinear_ac = upsample2x_bilinear_ac;
+    t.transpose = transpose;
     t.int8_path = int8_path;
     t.peak_f32_gflops = peak_f32;
     return t;

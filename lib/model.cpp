@@ -447,8 +447,7 @@ void conv(Ctx& c, const float* in, int h, int w, const ConvW& W, int stride, flo
 // [N, C] tokens -> [C, gh, gw].
 void tokens_to_chw(Ctx& c, const float* tokens, int64_t ld, int C, float* out) {
   if (c.plan()) return;
-  for (int n = 0; n < c.N; n++)
-    for (int ch = 0; ch < C; ch++) out[size_t(ch) * c.N + n] = tokens[n * ld + ch];
+  k::transpose(tokens, c.N, C, ld, out, c.N);
 }
 
 // RCU: x + conv2(relu(conv1(relu(x)))).

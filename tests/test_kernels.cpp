@@ -755,6 +755,23 @@ TEST_CASE("conv2d: Q8_0 tap-major weights, int8 path with scratch, bands, every 
   });
 }
 
+TEST_CASE("transpose: edge shapes and strides, exact, every variant") {
+  for_each_isa([&] {
+    for (auto rc : {std::pair<int, int>{1, 1}, {3, 5}, {8, 8}, {9, 17}, {16, 4}, {33, 130}, {128, 16}}) {
+      CAPTURE(rc.first); CAPTURE(rc.second);
+      const int rows = rc.first, cols = rc.second, lds = cols + 3, ldd = rows + 1;
+      const auto src = randn(size_t(rows) * lds, 61);
+      std::vector<float> dst(size_t(cols) * ldd + 1, -7.0f);
+      k::transpose(src.data(), rows, cols, lds, dst.data() + 1, ldd);  // dst + 1: unaligned
+      bool ok = dst[0] == -7.0f;
+      for (int c = 0; c < cols; c++)
+        for (int r = 0; r < ldd; r++)
+          ok = ok && dst[1 + size_t(c) * ldd + r] == (r < rows ? src[size_t(r) * lds + c] : -7.0f);
+      CHECK(ok);
+    }
+  });
+}
+
 TEST_CASE("conv_transpose (kernel == stride) and bilinear x2 with align_corners, every variant") {
   for_each_isa([&] {
     for (int kk : {2, 4}) {

@@ -658,15 +658,10 @@ struct Body {
         if (h != cur) {  // K^T of this head, key blocks [hd][BK], padded keys zero
           for (int kbk = 0; kbk < nkb; kbk++) {
             float* dst = kt + size_t(kbk) * hd * BK;
-            for (int kk = 0; kk < BK; kk++) {
-              const int key = kbk * BK + kk;
-              if (key < nk) {
-                const float* src = a.k + int64_t(key) * a.ldk + h * hd;
-                for (int j = 0; j < hd; j++) dst[j * BK + kk] = src[j];
-              } else {
-                for (int j = 0; j < hd; j++) dst[j * BK + kk] = 0.0f;
-              }
-            }
+            const int key0 = kbk * BK, nkey = std::min(BK, nk - key0);
+            transpose(a.k + int64_t(key0) * a.ldk + h * hd, nkey, hd, a.ldk, dst, BK);
+            for (int j = 0; j < hd; j++)
+              for (int kk = nkey; kk < BK; kk++) dst[j * BK + kk] = 0.0f;
           }
           cur = h;
         }

@@ -251,31 +251,49 @@ TEST_CASE("encode_q8_0: GGUF's block rule") {
   for (int j = 0; j < 34; j++) CHECK(b[j] == 0);
 }
 
+namespace {
+
+// The f32 tiny DPT model, rewritten: every tensor copied into a writer unless `replace` adds
+// its own for it (and returns true). The file stays open, as the writer reads the tensors
+// only when it writes.
+struct TinyDptRewrite {
+  mut3r::GgufFile src;
+  mut3r::ModelConfig cfg;
+  TinyDptRewrite() {
+    std::string err;
+    REQUIRE(src.open(model_path("tiny-dpt", ""), &err) == mut3r::Status::ok);
+    REQUIRE(mut3r::config_from_gguf(src, &cfg, &err) == mut3r::Status::ok);
+  }
+  template <class Replace>
+  void fill(mut3r::GgufWriter* w, const Replace& replace) const {
+    for (const auto& kv : src.values()) w->set(kv.first, kv.second);
+    for (const mut3r::TensorSpec& s : mut3r::expected_tensors(cfg)) {
+      const mut3r::GgufTensor* t = src.tensor(s.name);
+      REQUIRE(t);
+      if (!replace(s, *t, w)) w->add_tensor(t->name, t->type, t->shape, t->data, t->nbytes);
+    }
+  }
+};
+
+}  // namespace
+
 TEST_CASE("engine on any mix: convolution weights stored f16") {
   // The f32 DPT model with every Conv2d weight rewritten as f16: the engine must run it (the
   // convolution takes its converting path) and stay within the f16 limits.
   std::string err;
-  mut3r::GgufFile src;
-  REQUIRE(src.open(model_path("tiny-dpt", ""), &err) == mut3r::Status::ok);
-  mut3r::ModelConfig cfg;
-  REQUIRE(mut3r::config_from_gguf(src, &cfg, &err) == mut3r::Status::ok);
+  const TinyDptRewrite model;
   mut3r::GgufWriter w;
-  for (const auto& kv : src.values()) w.set(kv.first, kv.second);
   std::vector<std::vector<uint16_t>> halves;
-  halves.reserve(src.tensors().size());
+  halves.reserve(model.src.tensors().size());
   int converted = 0;
-  for (const mut3r::TensorSpec& s : mut3r::expected_tensors(cfg)) {
-    const mut3r::GgufTensor* t = src.tensor(s.name);
-    REQUIRE(t);
-    if (s.use == mut3r::TensorUse::conv) {
-      halves.emplace_back(size_t(t->numel()));
-      mut3r::kernels::encode_f16(static_cast<const float*>(t->data), t->numel(), halves.back().data());
-      w.add_tensor(t->name, GgmlType::f16, t->shape, halves.back().data(), halves.back().size() * 2);
-      converted++;
-    } else {
-      w.add_tensor(t->name, t->type, t->shape, t->data, t->nbytes);
-    }
-  }
+  model.fill(&w, [&](const mut3r::TensorSpec& s, const mut3r::GgufTensor& t, mut3r::GgufWriter* out) {
+    if (s.use != mut3r::TensorUse::conv) return false;
+    halves.emplace_back(size_t(t.numel()));
+    mut3r::kernels::encode_f16(static_cast<const float*>(t.data), t.numel(), halves.back().data());
+    out->add_tensor(t.name, GgmlType::f16, t.shape, halves.back().data(), halves.back().size() * 2);
+    converted++;
+    return true;
+  });
   CHECK(converted > 20);
   const std::string path = test::out_dir() + "/tiny-dpt-conv-f16.gguf";
   REQUIRE_MESSAGE(w.write(path, &err) == mut3r::Status::ok, err);
@@ -291,33 +309,25 @@ TEST_CASE("engine on any mix: a Q8_0 convolution must be tap-major") {
   // the q8_0 limits; with the PyTorch shape [out, in, k, k] it is no GGUF Q8_0 tensor at all
   // (the innermost dimension, kx, is not a multiple of 32), which the writer refuses.
   std::string err;
-  mut3r::GgufFile src;
-  REQUIRE(src.open(model_path("tiny-dpt", ""), &err) == mut3r::Status::ok);
-  mut3r::ModelConfig cfg;
-  REQUIRE(mut3r::config_from_gguf(src, &cfg, &err) == mut3r::Status::ok);
+  const TinyDptRewrite model;
   const std::string name = "head.dpt_self.scratch.refinenet1.resConfUnit1.conv1.weight";
   for (int tap_major = 0; tap_major < 2; tap_major++) {
     CAPTURE(tap_major);
     mut3r::GgufWriter w;
-    for (const auto& kv : src.values()) w.set(kv.first, kv.second);
     std::vector<uint8_t> q8;
-    for (const mut3r::TensorSpec& s : mut3r::expected_tensors(cfg)) {
-      const mut3r::GgufTensor* t = src.tensor(s.name);
-      REQUIRE(t);
-      if (s.name != name) {
-        w.add_tensor(t->name, t->type, t->shape, t->data, t->nbytes);
-        continue;
-      }
+    model.fill(&w, [&](const mut3r::TensorSpec& s, const mut3r::GgufTensor& t, mut3r::GgufWriter* out) {
+      if (s.name != name) return false;
       REQUIRE(s.shape[1] % 32 == 0);
       if (tap_major) {
-        mut3r::encode_tensor(static_cast<const float*>(t->data), s, GgmlType::q8_0, &q8);
-        w.add_tensor(t->name, GgmlType::q8_0, mut3r::stored_shape(s, GgmlType::q8_0), q8.data(), q8.size());
+        mut3r::encode_tensor(static_cast<const float*>(t.data), s, GgmlType::q8_0, &q8);
+        out->add_tensor(t.name, GgmlType::q8_0, mut3r::stored_shape(s, GgmlType::q8_0), q8.data(), q8.size());
       } else {
-        q8.resize(size_t(t->numel()) / 32 * 34);
-        mut3r::kernels::encode_q8_0(static_cast<const float*>(t->data), t->numel(), q8.data());
-        w.add_tensor(t->name, GgmlType::q8_0, t->shape, q8.data(), q8.size());
+        q8.resize(size_t(t.numel()) / 32 * 34);
+        mut3r::kernels::encode_q8_0(static_cast<const float*>(t.data), t.numel(), q8.data());
+        out->add_tensor(t.name, GgmlType::q8_0, t.shape, q8.data(), q8.size());
       }
-    }
+      return true;
+    });
     const std::string path = test::out_dir() + "/tiny-dpt-conv-q8.gguf";
     if (!tap_major) {
       CHECK(w.write(path, &err) != mut3r::Status::ok);

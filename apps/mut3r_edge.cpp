@@ -65,6 +65,9 @@ void print_usage(FILE* f) {
           "  --threads N         compute threads (0 = default)\n"
           "  --isa NAME          kernel variant: generic, avx2, avx512, neon, neon-dotprod, or\n"
           "                      best (default; also set by the MUT3R_ISA environment variable)\n"
+          "  --weights HOW       map (default): the model file mapped read-only; read: read\n"
+          "                      into memory (2 MiB pages where the kernel gives them), which\n"
+          "                      can be faster where 4 KiB page misses are costly\n"
           "  --conf-thr X        keep a pixel in points.ply if conf_self > X (default 1.5)\n"
           "  --npy               also write every model output of frame t as\n"
           "                      OUTDIR/<ttt>_<key>.npy (float32, CUT3R's shapes)\n"
@@ -192,6 +195,7 @@ struct Options {
   int long_side = 0;
   int threads = 0;
   std::string isa;
+  mut3r::WeightStorage weights = mut3r::WeightStorage::map;
   float conf_thr = 1.5f;
   bool npy = false;
   OutputSelection outputs;
@@ -255,6 +259,11 @@ Options parse_args(int argc, char** argv) {
       if (!parse_int(v, 1, 1 << 16, &o.long_side))
         usage_error("bad --long-side '" + v + "': expected a positive integer");
       o.has_long_side = true;
+    } else if (name == "--weights") {
+      const std::string v = value();
+      if (v == "map") o.weights = mut3r::WeightStorage::map;
+      else if (v == "read") o.weights = mut3r::WeightStorage::read;
+      else usage_error("bad --weights '" + v + "': expected map or read");
     } else if (name == "--isa") {
       o.isa = value();
       const char* why = nullptr;
@@ -509,13 +518,13 @@ int run(const Options& o) {
 
   mut3r::Model model;
   std::string err;
-  if (model.load(o.model, &err) != mut3r::Status::ok)
+  if (model.load(o.model, o.weights, &err) != mut3r::Status::ok)
     run_error("cannot load model " + o.model + ": " + (err.empty() ? "failed" : err));
   const mut3r::ModelConfig& cfg = model.config();
   const int patch = cfg.patch_size > 0 ? cfg.patch_size : 16;
   mut3r::Model ref_model;
   if (!o.compare.empty()) {
-    if (ref_model.load(o.compare, &err) != mut3r::Status::ok)
+    if (ref_model.load(o.compare, o.weights, &err) != mut3r::Status::ok)
       run_error("cannot load reference model " + o.compare + ": " + (err.empty() ? "failed" : err));
     if (ref_model.config().patch_size != cfg.patch_size ||
         ref_model.config().dec_depth != cfg.dec_depth)

@@ -48,7 +48,7 @@ void usage(std::FILE* f) {
   std::fprintf(f,
                "usage: bench_stream MODEL.gguf [--size WxH] [--camera WxH] [--frames N]\n"
                "                    [--threads T] [--warmup W] [--modes LIST] [--interleave]\n"
-               "                    [--per-frame] [--outputs LIST]\n"
+               "                    [--per-frame] [--outputs LIST] [--weights map|read]\n"
                "\n"
                "  --size WxH     model input (default: the camera image preprocessed at the\n"
                "                 model's training size: 224x224 or 512x384)\n"
@@ -61,7 +61,9 @@ void usage(std::FILE* f) {
                "                 default runs one mode after the other, one stream at a time)\n"
                "  --per-frame    also print every frame's times as it runs\n"
                "  --outputs LIST the maps the streams compute: comma-separated self, world,\n"
-               "                 rgb, motion (default all; pose and state always run)\n");
+               "                 rgb, motion (default all; pose and state always run)\n"
+               "  --weights HOW  map (default): the file mapped; read: read into memory\n"
+               "                 (mut3r::WeightStorage)\n");
 }
 
 bool parse_size(const char* s, int* w, int* h) {
@@ -188,6 +190,7 @@ int main(int argc, char** argv) {
   std::string model_path;
   int W = 0, H = 0, cam_w = 640, cam_h = 480, frames = 5, warmup = 1, threads = 0;
   bool per_frame = false, interleave = false;
+  mut3r::WeightStorage storage = mut3r::WeightStorage::map;
   unsigned outputs = mut3r::output_all;
   std::vector<const Mode*> modes;
   for (int i = 1; i < argc; ++i) {
@@ -208,6 +211,11 @@ int main(int argc, char** argv) {
       if (!parse_int(val(), 0, &threads)) return usage(stderr), 2;
     } else if (!std::strcmp(a, "--per-frame")) {
       per_frame = true;
+    } else if (!std::strcmp(a, "--weights")) {
+      const char* v = val();
+      if (v && !std::strcmp(v, "map")) storage = mut3r::WeightStorage::map;
+      else if (v && !std::strcmp(v, "read")) storage = mut3r::WeightStorage::read;
+      else return usage(stderr), 2;
     } else if (!std::strcmp(a, "--interleave")) {
       interleave = true;
     } else if (!std::strcmp(a, "--outputs")) {
@@ -283,7 +291,7 @@ int main(int argc, char** argv) {
   mut3r::Model model;
   std::string err;
   const auto tl = clk::now();
-  if (model.load(model_path, &err) != mut3r::Status::ok) {
+  if (model.load(model_path, storage, &err) != mut3r::Status::ok) {
     std::fprintf(stderr, "bench_stream: %s\n", err.c_str());
     return 1;
   }

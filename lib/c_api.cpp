@@ -176,6 +176,19 @@ int mut3r_model_load(const char* path, mut3r_model** out) {
   });
 }
 
+int mut3r_model_load_with(const char* path, int storage, mut3r_model** out) {
+  return guarded("mut3r_model_load_with", [&]() -> int {
+    if (!out) return invalid("mut3r_model_load_with: null output pointer");
+    *out = nullptr;
+    if (!path) return invalid("mut3r_model_load_with: null path");
+    if (storage != MUT3R_WEIGHTS_MAP && storage != MUT3R_WEIGHTS_READ)
+      return invalid("mut3r_model_load_with: storage must be MUT3R_WEIGHTS_MAP or MUT3R_WEIGHTS_READ");
+    return new_model("mut3r_model_load_with", out, [&](mut3r::Model* model, std::string* err) {
+      return model->load(path, static_cast<mut3r::WeightStorage>(storage), err);
+    });
+  });
+}
+
 int mut3r_model_load_memory(const void* data, size_t size, mut3r_model** out) {
   return guarded("mut3r_model_load_memory", [&]() -> int {
     if (!out) return invalid("mut3r_model_load_memory: null output pointer");

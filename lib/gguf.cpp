@@ -338,14 +338,14 @@ int64_t GgufTensor::numel() const {
 
 GgufFile::~GgufFile() = default;
 
-Status GgufFile::open(const std::string& path, std::string* err) {
+Status GgufFile::open(const std::string& path, std::string* err, bool read) {
   map_.close();
   base_ = nullptr;
   size_ = 0;
   kv_.clear();
   tensors_.clear();
   index_.clear();
-  const Status ms = map_.open(path, "GGUF file", err);
+  const Status ms = map_.open(path, "GGUF file", err, read);
   if (ms != Status::ok) return ms;
   base_ = map_.data();
   size_ = map_.size();

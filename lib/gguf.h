@@ -57,9 +57,10 @@ class GgufFile {
   GgufFile(const GgufFile&) = delete;
   GgufFile& operator=(const GgufFile&) = delete;
 
-  // Maps the file read-only. Any malformed or truncated content is a format_error naming
-  // what is wrong; nothing is read out of bounds.
-  Status open(const std::string& path, std::string* err);
+  // Maps the file read-only (or, with `read`, reads it into memory: MappedFile). Any
+  // malformed or truncated content is a format_error naming what is wrong; nothing is read
+  // out of bounds.
+  Status open(const std::string& path, std::string* err, bool read = false);
   // Parses a caller-owned blob in place (it must outlive this object). No copy.
   Status open_memory(const void* data, size_t size, std::string* err);
 

@@ -16,8 +16,11 @@ class MappedFile {
   MappedFile(const MappedFile&) = delete;
   MappedFile& operator=(const MappedFile&) = delete;
 
-  // `what` names the expected content in messages ("GGUF file", "checkpoint").
-  Status open(const std::string& path, const char* what, std::string* err);
+  // `what` names the expected content in messages ("GGUF file", "checkpoint"). With `read`,
+  // the file is read into anonymous memory (2 MiB pages where the kernel gives them, then
+  // made read-only) instead of being mapped: its pages are then the process's own, which
+  // costs a read at load but spares the TLB misses and page-table work of 4 KiB file pages.
+  Status open(const std::string& path, const char* what, std::string* err, bool read = false);
   void close();
   const uint8_t* data() const { return data_; }
   size_t size() const { return size_; }
@@ -25,6 +28,7 @@ class MappedFile {
  private:
   const uint8_t* data_ = nullptr;
   size_t size_ = 0;
+  size_t mapped_ = 0;  // bytes of the mapping (the file's size, or that rounded up to 2 MiB)
 };
 
 }  // namespace mut3r

@@ -26,9 +26,13 @@ Model::Model() = default;
 Model::~Model() = default;
 
 Status Model::load(const std::string& path, std::string* err) {
+  return load(path, WeightStorage::map, err);
+}
+
+Status Model::load(const std::string& path, WeightStorage storage, std::string* err) {
   file_.reset(new (std::nothrow) GgufFile());
   if (!file_) return fail(err, Status::out_of_memory, "out of memory");
-  Status s = file_->open(path, err);
+  Status s = file_->open(path, err, storage == WeightStorage::read);
   if (s != Status::ok) {
     file_.reset();
     return s;

@@ -411,6 +411,7 @@ TEST_CASE("cli: help and usage errors") {
   check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--gates", "self,bogus", "f.png"}, d), 2,
               "--gates");
   check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--isa", "bogus", "f.png"}, d), 2, "--isa");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--weights", "mmap", "f.png"}, d), 2, "--weights");
   // --outputs: unknown or empty names, and names that would write nothing.
   const Run bad_name = run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs", "self,bogus", "f.png"}, d);
   check_error(bad_name, 2, "unknown output 'bogus'");
@@ -581,13 +582,14 @@ TEST_CASE("cli: folder listing: image extensions in any case, byte-wise name ord
   CHECK(!exists(d + "/out/depth/000004.png"));
 }
 
-TEST_CASE("cli: explicit frame list, --size, --quiet, nested new output folder") {
+TEST_CASE("cli: explicit frame list, --size, --quiet, --weights read, nested new output folder") {
   const std::string model = "tiny-dpt";
   REQUIRE_MESSAGE(exists(gguf(model)), "run convert_golden_models first");
   const std::string d = fresh_dir("explicit");
   const std::string outdir = d + "/a/b/c";
+  // --weights read: the file read into memory, the same outputs.
   std::vector<std::string> args = {"-m", gguf(model), "-o", outdir, "--size", "80x48", "--quiet", "--no-gate",
-                                   "--threads", "1", "--conf-thr=1.0", "--npy"};
+                                   "--threads", "1", "--conf-thr=1.0", "--npy", "--weights", "read"};
   for (int t = 0; t < 6; t++) args.push_back(golden(model) + "/frames/frame_" + idx3(t) + ".png");
   Run r = run_edge(args, d);
   REQUIRE_MESSAGE(r.exited, describe(r));

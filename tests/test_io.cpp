@@ -764,3 +764,47 @@ TEST_CASE("C API header compiles as C") {
     CHECK_MESSAGE(rc == 0, "C compile failed (" << std_flag << "), see " << dir << "/c_header_check.log");
   }
 }
+
+// Needs the converted golden model; skipped if it is not there yet.
+TEST_CASE("C API: weights read into memory give the mapped file's outputs, bit for bit") {
+  const std::string path = golden_gguf("tiny-dpt-q8_0");
+  if (!file_exists(path)) {
+    MESSAGE("skipped: " << path << " not found (run the convert_golden_models test first)");
+    return;
+  }
+  mut3r_model* m = reinterpret_cast<mut3r_model*>(0x1);
+  CHECK(mut3r_model_load_with(path.c_str(), 7, &m) == MUT3R_INVALID_ARGUMENT);
+  CHECK(m == nullptr);
+  CHECK(std::string(mut3r_last_error()).find("MUT3R_WEIGHTS_READ") != std::string::npos);
+  CHECK(mut3r_model_load_with(nullptr, MUT3R_WEIGHTS_READ, &m) == MUT3R_INVALID_ARGUMENT);
+  CHECK(mut3r_model_load_with((path + ".missing").c_str(), MUT3R_WEIGHTS_READ, &m) == MUT3R_IO_ERROR);
+  CHECK(m == nullptr);
+
+  std::vector<float> img(size_t(3) * 48 * 80);
+  for (size_t i = 0; i < img.size(); i++) img[i] = float(int(i % 97) - 48) / 48.0f;
+  std::vector<std::vector<float>> outs[2];
+  for (int storage : {MUT3R_WEIGHTS_MAP, MUT3R_WEIGHTS_READ}) {
+    mut3r_model* model = nullptr;
+    REQUIRE_MESSAGE(mut3r_model_load_with(path.c_str(), storage, &model) == MUT3R_OK, mut3r_last_error());
+    mut3r_model_config info;
+    REQUIRE(mut3r_model_info(model, &info) == MUT3R_OK);
+    CHECK(info.weight_bytes > 0);
+    mut3r_stream_options opt;
+    mut3r_stream_options_init(&opt);
+    opt.width = 80;
+    opt.height = 48;
+    mut3r_stream* s = nullptr;
+    REQUIRE_MESSAGE(mut3r_stream_create(model, &opt, &s) == MUT3R_OK, mut3r_last_error());
+    for (int t = 0; t < 2; t++) {
+      mut3r_frame out;
+      REQUIRE_MESSAGE(mut3r_stream_step(s, img.data(), &out) == MUT3R_OK, mut3r_last_error());
+      outs[storage].emplace_back(out.pts3d_in_self_view, out.pts3d_in_self_view + size_t(3) * 48 * 80);
+      outs[storage].emplace_back(out.camera_pose, out.camera_pose + 7);
+    }
+    mut3r_stream_free(s);
+    mut3r_model_free(model);
+  }
+  REQUIRE(outs[0].size() == outs[1].size());
+  for (size_t i = 0; i < outs[0].size(); i++)
+    CHECK(std::memcmp(outs[0][i].data(), outs[1][i].data(), outs[0][i].size() * sizeof(float)) == 0);
+}

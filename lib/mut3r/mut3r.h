@@ -24,6 +24,13 @@ namespace mut3r {
 class GgufFile;
 struct ModelWeights;
 
+// How Model::load brings the weights into memory. map (default): the file mapped read-only,
+// no copy, pages shared with the page cache. read: the file read into the process's own
+// memory (2 MiB pages where the kernel gives them, read-only afterwards): a copy at load, the
+// same resident size, fewer TLB misses; it helps where the weights that are read once a frame
+// stall on 4 KiB page misses (measured on a virtual machine: docs/benchmarks.md).
+enum class WeightStorage : int { map = 0, read = 1 };
+
 class Model {
  public:
   Model();
@@ -33,6 +40,8 @@ class Model {
 
   // Maps a GGUF file read-only and validates every tensor.
   Status load(const std::string& path, std::string* err = nullptr);
+  // The same with a choice of how the weights come into memory (WeightStorage).
+  Status load(const std::string& path, WeightStorage storage, std::string* err = nullptr);
   // Uses a caller-owned GGUF blob in place (for weights embedded in the binary).
   Status load_memory(const void* data, size_t size, std::string* err = nullptr);
 

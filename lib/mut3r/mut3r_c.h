@@ -133,6 +133,12 @@ const char* mut3r_last_error(void);
 
 /* Loads a GGUF file (mapped read-only). On failure *out is set to NULL. */
 int mut3r_model_load(const char* path, mut3r_model** out);
+/* The same with a choice of how the weights come into memory: MUT3R_WEIGHTS_MAP (as
+   mut3r_model_load) or MUT3R_WEIGHTS_READ (read into the process's own memory, 2 MiB pages
+   where the kernel gives them; see mut3r::WeightStorage). */
+#define MUT3R_WEIGHTS_MAP 0
+#define MUT3R_WEIGHTS_READ 1
+int mut3r_model_load_with(const char* path, int storage, mut3r_model** out);
 /* Uses a caller-owned GGUF blob in place: it must stay valid until mut3r_model_free. */
 int mut3r_model_load_memory(const void* data, size_t size, mut3r_model** out);
 void mut3r_model_free(mut3r_model* model);

@@ -7,7 +7,8 @@
 #   MODEL_DIR  where the seeded random models are written if missing (default:
 #              BUILD_DIR/models; about 10 GB for the six files)
 # Environment: THREADS (2), FRAMES (2), WARMUP (1), MODES (ungated,two-pass,streaming),
-#              ARCHS (cut3r-224-linear cut3r-512-dpt), TYPES (f32 f16 q8_0).
+#              ARCHS (cut3r-224-linear cut3r-512-dpt), TYPES (f32 f16 q8_0),
+#              WEIGHTS (map; or read: bench_stream --weights read).
 # Prints each bench_stream report in full; timings need an otherwise idle machine (the cpu
 # column of each report says whether it was).
 set -euo pipefail
@@ -20,6 +21,7 @@ WARMUP="${WARMUP:-1}"
 MODES="${MODES:-ungated,two-pass,streaming}"
 ARCHS="${ARCHS:-cut3r-224-linear cut3r-512-dpt}"
 TYPES="${TYPES:-f32 f16 q8_0}"
+WEIGHTS="${WEIGHTS:-map}"
 
 for exe in "$BUILD/bench/bench_stream" "$BUILD/apps/mut3r_convert"; do
   [ -x "$exe" ] || { echo "end_to_end.sh: $exe not found (build $BUILD first)" >&2; exit 1; }
@@ -34,8 +36,8 @@ for arch in $ARCHS; do
       "$BUILD/apps/mut3r_convert" --random "$arch" "$model" --type "$type" --seed 0
     fi
     echo
-    echo "== $arch $type: bench_stream $model --threads $THREADS --frames $FRAMES --warmup $WARMUP --modes $MODES --interleave"
+    echo "== $arch $type: bench_stream $model --threads $THREADS --frames $FRAMES --warmup $WARMUP --modes $MODES --interleave --weights $WEIGHTS"
     "$BUILD/bench/bench_stream" "$model" --threads "$THREADS" --frames "$FRAMES" \
-      --warmup "$WARMUP" --modes "$MODES" --interleave
+      --warmup "$WARMUP" --modes "$MODES" --interleave --weights "$WEIGHTS"
   done
 done

@@ -609,6 +609,63 @@ TEST_CASE("rope2d: rotate-half pairs, y then x, negative positions, fp16 roundin
   });
 }
 
+namespace {
+
+// A row band of a [C, h, w] map, rows [r0, r1), in a buffer whose channels are `gap` rows of
+// NaN apart, with NaN rows before the first and after the last: a kernel reading any row the
+// band does not hold produces NaN.
+struct GuardedBand {
+  std::vector<float> buf;
+  int64_t plane = 0;
+  const float* data = nullptr;
+  GuardedBand(const std::vector<float>& map, int C, int w, int h, int r0, int r1, int gap = 2) {
+    const int rows = r1 - r0;
+    plane = int64_t(rows + gap) * w;
+    buf.assign(size_t(C * plane + 2 * gap * w), NAN);
+    float* base = buf.data() + gap * w;
+    for (int c = 0; c < C; c++)
+      for (int y = r0; y < r1; y++)
+        std::memcpy(base + c * plane + int64_t(y - r0) * w, map.data() + (size_t(c) * h + y) * w,
+                    sizeof(float) * size_t(w));
+    data = base;
+  }
+};
+
+bool same_bits(const std::vector<float>& a, const std::vector<float>& b) {
+  return a.size() == b.size() && std::memcmp(a.data(), b.data(), sizeof(float) * a.size()) == 0;
+}
+
+
+// conv2d's reference in double over a whole [cin, h, w] map (padding k/2): w(co, ci, ky, kx)
+// gives the weight, so that either layout can be read; bias and residual may be null.
+template <class Weight>
+std::vector<double> conv2d_reference(const std::vector<float>& in, int cin, int h, int w, int cout,
+                                     int kk, int stride, const Weight& wt, const float* bias,
+                                     bool relu_in, bool relu_out, const float* res) {
+  const int pad = kk / 2, ho = (h + 2 * pad - kk) / stride + 1, wo = (w + 2 * pad - kk) / stride + 1;
+  std::vector<double> ref(size_t(cout) * ho * wo);
+  for (int co = 0; co < cout; co++)
+    for (int y = 0; y < ho; y++)
+      for (int x = 0; x < wo; x++) {
+        double acc = bias ? bias[co] : 0.0;
+        for (int ci = 0; ci < cin; ci++)
+          for (int ky = 0; ky < kk; ky++)
+            for (int kx = 0; kx < kk; kx++) {
+              const int iy = y * stride - pad + ky, ix = x * stride - pad + kx;
+              if (iy < 0 || ix < 0 || iy >= h || ix >= w) continue;
+              double v = in[(size_t(ci) * h + iy) * w + ix];
+              if (relu_in) v = std::max(v, 0.0);
+              acc += v * wt(co, ci, ky, kx);
+            }
+        if (relu_out) acc = std::max(acc, 0.0);
+        if (res) acc += res[(size_t(co) * ho + y) * wo + x];
+        ref[(size_t(co) * ho + y) * wo + x] = acc;
+      }
+  return ref;
+}
+
+}  // namespace
+
 TEST_CASE("conv2d: kernel 1/3, stride 1/2, padding, fused ReLU and residual, every variant") {
   struct S { int cin, cout, h, w, kk, stride; };
   const S shapes[] = {{1, 1, 1, 1, 1, 1},  {3, 5, 4, 7, 3, 1},   {4, 2, 5, 5, 3, 2},  {2, 3, 6, 3, 1, 1},
@@ -637,24 +694,10 @@ TEST_CASE("conv2d: kernel 1/3, stride 1/2, padding, fused ReLU and residual, eve
         a.relu_output = variant != 0;
         a.residual = variant == 1 ? res.data() : nullptr;
         k::conv2d(a);
-        std::vector<double> ref(out.size());
-        for (int co = 0; co < s.cout; co++)
-          for (int y = 0; y < ho; y++)
-            for (int x = 0; x < wo; x++) {
-              double acc = a.bias ? b[size_t(co)] : 0.0;
-              for (int ci = 0; ci < s.cin; ci++)
-                for (int ky = 0; ky < s.kk; ky++)
-                  for (int kx = 0; kx < s.kk; kx++) {
-                    const int iy = y * s.stride - pad + ky, ix = x * s.stride - pad + kx;
-                    if (iy < 0 || ix < 0 || iy >= s.h || ix >= s.w) continue;
-                    double v = in[(size_t(ci) * s.h + iy) * s.w + ix];
-                    if (a.relu_input) v = std::max(v, 0.0);
-                    acc += v * w[((size_t(co) * s.cin + ci) * s.kk + ky) * s.kk + kx];
-                  }
-              if (a.relu_output) acc = std::max(acc, 0.0);
-              if (a.residual) acc += res[(size_t(co) * ho + y) * wo + x];
-              ref[(size_t(co) * ho + y) * wo + x] = acc;
-            }
+        const auto ref = conv2d_reference(
+            in, s.cin, s.h, s.w, s.cout, s.kk, s.stride,
+            [&](int co, int ci, int ky, int kx) { return double(w[((size_t(co) * s.cin + ci) * s.kk + ky) * s.kk + kx]); },
+            a.bias, a.relu_input, a.relu_output, a.residual);
         CHECK(nmse(out.data(), ref.data(), out.size()) < 1e-10);
       }
     }
@@ -695,25 +738,10 @@ TEST_CASE("conv2d: Q8_0 tap-major weights, int8 path with scratch, bands, every 
         a.relu_input = variant == 1;
         a.relu_output = variant == 1;
         a.residual = variant == 1 ? res.data() : nullptr;
-        std::vector<double> ref(size_t(s.cout) * ho * wo);
-        for (int co = 0; co < s.cout; co++)
-          for (int y = 0; y < ho; y++)
-            for (int x = 0; x < wo; x++) {
-              double acc = bias[size_t(co)];
-              for (int ky = 0; ky < s.kk; ky++)
-                for (int kx = 0; kx < s.kk; kx++) {
-                  const int iy = y * s.stride - pad + ky, ix = x * s.stride - pad + kx;
-                  if (iy < 0 || ix < 0 || iy >= s.h || ix >= s.w) continue;
-                  for (int ci = 0; ci < s.cin; ci++) {
-                    double v = in[(size_t(ci) * s.h + iy) * s.w + ix];
-                    if (a.relu_input) v = std::max(v, 0.0);
-                    acc += v * wd[size_t(co) * K + (ky * s.kk + kx) * s.cin + ci];
-                  }
-                }
-              if (a.relu_output) acc = std::max(acc, 0.0);
-              if (a.residual) acc += res[(size_t(co) * ho + y) * wo + x];
-              ref[(size_t(co) * ho + y) * wo + x] = acc;
-            }
+        const auto ref = conv2d_reference(
+            in, s.cin, s.h, s.w, s.cout, s.kk, s.stride,
+            [&](int co, int ci, int ky, int kx) { return wd[size_t(co) * K + (ky * s.kk + kx) * s.cin + ci]; },
+            a.bias, a.relu_input, a.relu_output, a.residual);
         // Without scratch: the scalar path (float inputs, dequantized weights).
         std::vector<float> plain(ref.size());
         a.out = plain.data();
@@ -728,28 +756,29 @@ TEST_CASE("conv2d: Q8_0 tap-major weights, int8 path with scratch, bands, every 
         a.out = out.data();
         k::conv2d(a);
         CHECK(nmse(out.data(), ref.data(), ref.size()) < 1e-12);
-        // By row bands (stride 1): the whole map's values, bit for bit.
-        if (s.stride != 1) continue;
+        // By row bands of two output rows, each from only the input rows it reads (NaN
+        // around them): the whole map's values, bit for bit.
         std::vector<float> banded(ref.size(), -1.0f);
         for (int y0 = 0; y0 < ho; y0 += 2) {
           const int y1 = std::min(ho, y0 + 2);
-          const int lo = std::max(0, y0 - pad), hi = std::min(s.h, y1 - 1 - pad + s.kk);
+          const int lo = std::max(0, y0 * s.stride - pad), hi = std::min(s.h, (y1 - 1) * s.stride - pad + s.kk);
+          const GuardedBand g(in, s.cin, s.w, s.h, lo, hi);
           k::Conv2dArgs b = a;
-          b.in = in.data() + size_t(lo) * s.w;
-          b.h_in = hi - lo;
-          b.in_row0 = lo;
-          b.in_plane = int64_t(s.h) * s.w;
-          b.out = banded.data() + size_t(y0) * wo;
-          b.h_out = y1 - y0;
-          b.out_row0 = y0;
+          b.in = g.data; b.h_in = hi - lo; b.in_row0 = lo; b.in_plane = g.plane;
+          b.out = banded.data() + size_t(y0) * wo; b.h_out = y1 - y0; b.out_row0 = y0;
           b.out_plane = int64_t(ho) * wo;
-          b.residual = nullptr;
-          b.relu_output = false;
+          std::vector<float> band_res;  // the residual is dense over the band's rows
+          if (a.residual) {
+            for (int co = 0; co < s.cout; co++)
+              band_res.insert(band_res.end(), a.residual + (size_t(co) * ho + y0) * wo,
+                              a.residual + (size_t(co) * ho + y1) * wo);
+            b.residual = band_res.data();
+          }
           std::vector<uint64_t> sb(k::conv2d_scratch_bytes(b) / 8 + 16);
           b.scratch = reinterpret_cast<void*>((reinterpret_cast<uintptr_t>(sb.data()) + 63) / 64 * 64);
           k::conv2d(b);
         }
-        if (variant == 0) CHECK(std::memcmp(banded.data(), out.data(), out.size() * sizeof(float)) == 0);
+        CHECK(same_bits(banded, out));
       }
     }
   });
@@ -817,33 +846,6 @@ TEST_CASE("conv_transpose (kernel == stride) and bilinear x2 with align_corners,
   });
 }
 
-namespace {
-
-// A row band of a [C, h, w] map, rows [r0, r1), in a buffer whose channels are `gap` rows of
-// NaN apart, with NaN rows before the first and after the last: a kernel reading any row the
-// band does not hold produces NaN.
-struct GuardedBand {
-  std::vector<float> buf;
-  int64_t plane = 0;
-  const float* data = nullptr;
-  GuardedBand(const std::vector<float>& map, int C, int w, int h, int r0, int r1, int gap = 2) {
-    const int rows = r1 - r0;
-    plane = int64_t(rows + gap) * w;
-    buf.assign(size_t(C * plane + 2 * gap * w), NAN);
-    float* base = buf.data() + gap * w;
-    for (int c = 0; c < C; c++)
-      for (int y = r0; y < r1; y++)
-        std::memcpy(base + c * plane + int64_t(y - r0) * w, map.data() + (size_t(c) * h + y) * w,
-                    sizeof(float) * size_t(w));
-    data = base;
-  }
-};
-
-bool same_bits(const std::vector<float>& a, const std::vector<float>& b) {
-  return a.size() == b.size() && std::memcmp(a.data(), b.data(), sizeof(float) * a.size()) == 0;
-}
-
-}  // namespace
 
 TEST_CASE("conv2d and bilinear x2 by row bands: the whole map's values bit for bit, every variant") {
   struct S { int cin, cout, h, w, kk, stride; };

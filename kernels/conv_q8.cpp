@@ -44,7 +44,9 @@ Plan plan_of(const Conv2dArgs& a) {
   return p;
 }
 
-bool int8_path_applies(const Conv2dArgs& a) {
+}  // namespace
+
+bool conv2d_q8_applies(const Conv2dArgs& a) {
   return a.weight.type == WeightType::q8_0 && a.c_in > 0 && a.c_in % kQ8Block == 0 &&
          a.k > 0 && a.weight.rows == a.c_out && a.weight.cols == int64_t(a.k) * a.k * a.c_in &&
          a.h_in > 0 && a.w_in > 0 && a.h_out > 0 && a.w_out > 0 && a.c_out > 0;
@@ -117,15 +119,8 @@ void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
   }
 }
 
-}  // namespace
-
 size_t conv2d_scratch_bytes(const Conv2dArgs& a) {
-  return int8_path_applies(a) ? plan_of(a).total() + 64 : 0;
-}
-
-void conv2d(const Conv2dArgs& a) {
-  if (a.scratch && int8_path_applies(a)) return conv2d_q8(a, active_isa());
-  active_isa().conv2d(a);
+  return conv2d_q8_applies(a) ? plan_of(a).total() + 64 : 0;
 }
 
 }  // namespace kernels

@@ -321,6 +321,13 @@ void conv_transpose_k_eq_s(const float* in, int c_in, int h, int w, const float*
   active_isa().conv_transpose_k_eq_s(in, c_in, h, w, weight, bias, c_out, k, out);
 }
 
+// Q8_0 weights with scratch: the int8 convolution (conv_q8.cpp), built from the active
+// variant's int8 pieces; everything else: the variant's own conv2d.
+void conv2d(const Conv2dArgs& a) {
+  if (a.scratch && conv2d_q8_applies(a)) return conv2d_q8(a, active_isa());
+  active_isa().conv2d(a);
+}
+
 void upsample2x_bilinear_ac(const Upsample2xArgs& a) { active_isa().upsample2x_bilinear_ac(a); }
 
 void transpose(const float* src, int64_t rows, int64_t cols, int64_t lds, float* dst, int64_t ldd) {

@@ -159,6 +159,12 @@ struct IsaTable {
 };
 
 const IsaTable& active_isa();
+
+// The int8 convolution (conv_q8.cpp): whether it takes `a` (Q8_0 tap-major weights, input
+// channels in whole blocks), and the convolution itself on `isa`'s pieces (a.scratch of
+// conv2d_scratch_bytes(a) bytes).
+bool conv2d_q8_applies(const Conv2dArgs& a);
+void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa);
 const IsaTable& isa_table_generic();
 // Defined by the ISA sources this build compiles (see CMakeLists.txt); each returns nullptr
 // when the CPU lacks what the variant needs.

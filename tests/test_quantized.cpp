@@ -336,7 +336,10 @@ TEST_CASE("engine on any mix: a Q8_0 convolution must be tap-major") {
     }
     REQUIRE_MESSAGE(w.write(path, &err) == mut3r::Status::ok, err);
     const RunErrors e = run_against_golden("tiny-dpt", path);
-    CHECK(e.pts_self.mean_rel() > 0);
+    // The Q8_0 convolution was used (the f32 file is two orders of magnitude closer) ...
+    const RunErrors e32 = run_against_golden("tiny-dpt", model_path("tiny-dpt", ""));
+    CHECK(e.pts_self.mean_rel() > 10 * e32.pts_self.mean_rel());
+    // ... and stays within the q8_0 limits.
     CHECK(e.pts_self.mean_rel() <= 2e-1);
     CHECK(e.conf_self.mean_rel() <= 5e-2);
     std::remove(path.c_str());

@@ -93,7 +93,8 @@ struct Q8Gemm {
   template <int R, int V>
   __attribute__((always_inline)) static inline void ukernel(
       int nb, const int8_t* aq, int64_t ldq, const float* ad, int64_t ldd, const int32_t* bq,
-      const float* bd, const int32_t* bs, float* c, int64_t ldc, bool load) {
+      const float* bd, const int32_t* bs, float* c, int64_t ldc, bool load, const Epi* ep,
+      int64_t m0, int64_t n0) {
     VF acc[R][V];
     for (int r = 0; r < R; r++)
       for (int v = 0; v < V; v++) acc[r][v] = load ? P::loadf(c + r * ldc + v * L) : P::zerof();
@@ -120,6 +121,11 @@ struct Q8Gemm {
         for (int r = 0; r < R; r++) acc[r][v] = P::fmaf(P::tofloat(s[r][v]), P::mulf(dw, da[r]), acc[r][v]);
       }
     }
+    if (ep && !B::epi_empty(*ep)) {  // the f32 body's epilogue, in registers
+      for (int r = 0; r < R; r++)
+        for (int v = 0; v < V; v++)
+          acc[r][v] = VF(B::epi_vector(typename B::V(acc[r][v]), *ep, m0 + r, n0 + v * L));
+    }
     for (int r = 0; r < R; r++)
       for (int v = 0; v < V; v++) P::storef(c + r * ldc + v * L, acc[r][v]);
   }
@@ -128,14 +134,17 @@ struct Q8Gemm {
   template <int R, int V>
   static void ukernel_upto(int rows, int nv, int nb, const int8_t* aq, int64_t ldq, const float* ad,
                            int64_t ldd, const int32_t* bq, const float* bd, const int32_t* bs,
-                           float* c, int64_t ldc, bool load) {
+                           float* c, int64_t ldc, bool load, const Epi* ep, int64_t m0,
+                           int64_t n0) {
     if constexpr (V > 1) {
-      if (nv < V) return ukernel_upto<R, V - 1>(rows, nv, nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load);
+      if (nv < V)
+        return ukernel_upto<R, V - 1>(rows, nv, nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load, ep, m0, n0);
     }
     if constexpr (R > 1) {
-      if (rows < R) return ukernel_upto<R - 1, V>(rows, nv, nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load);
+      if (rows < R)
+        return ukernel_upto<R - 1, V>(rows, nv, nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load, ep, m0, n0);
     }
-    ukernel<R, V>(nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load);
+    ukernel<R, V>(nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load, ep, m0, n0);
   }
 
   // Register-resident loop of the policy's dot-product instruction: GOP/s (2 per int8 MAC).
@@ -283,14 +292,15 @@ struct Q8Gemm {
             const float* ad = qa.d + m0 * nbk + b0;
             float* ct = y + m0 * ldy + n0;
             if (nc == nv * L) {
-              ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, ct, ldy, load);
+              ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, ct, ldy, load,
+                                    last ? &e : nullptr, m0, n0);
             } else {  // the last columns of N, not a whole vector
               if (load)
                 for (int r = 0; r < rows; r++) std::memcpy(tmp + r * NR, ct + r * ldy, sizeof(float) * nc);
-              ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, tmp, NR, load);
+              ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, tmp, NR, load, nullptr, 0, 0);
               for (int r = 0; r < rows; r++) std::memcpy(ct + r * ldy, tmp + r * NR, sizeof(float) * nc);
+              if (last) B::epilogue(ct, ldy, rows, nc, e, m0, n0);
             }
-            if (last) B::epilogue(ct, ldy, rows, nc, e, m0, n0);
           }
         }
       }

@@ -119,9 +119,11 @@ struct Body {
   // ACOL: A is column-major (A[r][k] at a[k * lda + r]), as conv_transpose's weights are.
   // NV <= NRV: only the panel's first NV vectors (a narrow panel at the end of a thread's
   // columns).
+  // ep: the tile epilogue, applied in registers before the store (the last K block), for C's
+  // rows m0.. and columns n0..; null: store the sums as they are.
   template <int R, bool ACOL = false, int NV = NRV>
   static void ukernel(int kc, const float* a, int64_t lda, const float* bp, float* c, int64_t ldc,
-                      bool load) {
+                      bool load, const Epi* ep = nullptr, int64_t m0 = 0, int64_t n0 = 0) {
     V acc[R][NV];
     if (load) {
       for (int r = 0; r < R; r++)
@@ -152,6 +154,17 @@ struct Body {
         }
       }
     }
+    store_tile<R, NV>(acc, c, ldc, ep, m0, n0);
+  }
+
+  // C's tile from registers, through the epilogue if there is one (ep null or empty: none).
+  template <int R, int NV>
+  static void store_tile(V (&acc)[R][NV], float* c, int64_t ldc, const Epi* ep, int64_t m0,
+                         int64_t n0) {
+    if (ep && !epi_empty(*ep)) {
+      for (int r = 0; r < R; r++)
+        for (int v = 0; v < NV; v++) acc[r][v] = epi_vector(acc[r][v], *ep, m0 + r, n0 + v * W);
+    }
     for (int r = 0; r < R; r++)
       for (int v = 0; v < NV; v++) acc[r][v].store_unaligned(c + r * ldc + v * W);
   }
@@ -168,34 +181,42 @@ struct Body {
   // ukernel<rows, false, nv> through templates (rows <= MR, nv <= NRV).
   template <int R, int NV = NRV>
   static void ukernel_upto_nv(int rows, int nv, int kc, const float* a, int64_t lda, const float* bp,
-                              float* c, int64_t ldc, bool load) {
+                              float* c, int64_t ldc, bool load, const Epi* ep, int64_t m0,
+                              int64_t n0) {
     if constexpr (NV > 1) {
-      if (nv < NV) return ukernel_upto_nv<R, NV - 1>(rows, nv, kc, a, lda, bp, c, ldc, load);
+      if (nv < NV) return ukernel_upto_nv<R, NV - 1>(rows, nv, kc, a, lda, bp, c, ldc, load, ep, m0, n0);
     }
     if constexpr (R > 1) {
-      if (rows < R) return ukernel_upto_nv<R - 1, NV>(rows, nv, kc, a, lda, bp, c, ldc, load);
+      if (rows < R) return ukernel_upto_nv<R - 1, NV>(rows, nv, kc, a, lda, bp, c, ldc, load, ep, m0, n0);
     }
-    ukernel<R, false, NV>(kc, a, lda, bp, c, ldc, load);
+    ukernel<R, false, NV>(kc, a, lda, bp, c, ldc, load, ep, m0, n0);
+  }
+
+  static bool epi_empty(const Epi& e) {
+    return !e.bias_col && !e.bias_row && !e.relu && !e.gelu && !e.res;
+  }
+  // The epilogue on one vector of C (row m, columns n..n+W): bias, ReLU, GELU, residual, in
+  // that order.
+  static V epi_vector(V v, const Epi& e, int64_t m, int64_t n) {
+    if (e.bias_row) v += V(e.bias_row[m]);
+    if (e.bias_col) v += V::load_unaligned(e.bias_col + n);
+    if (e.relu) v = xsimd::max(v, V(0.0f));
+    if (e.gelu) v = gelu_v(v);
+    if (e.res) v += V::load_unaligned(e.res + m * e.ldr + n);
+    return v;
   }
 
   static void epilogue(float* c, int64_t ldc, int rows, int cols, const Epi& e, int64_t m0,
                        int64_t n0) {
-    if (!e.bias_col && !e.bias_row && !e.relu && !e.gelu && !e.res) return;
+    if (epi_empty(e)) return;
     for (int r = 0; r < rows; r++) {
       float* cr = c + r * ldc;
       const float* rr = e.res ? e.res + (m0 + r) * e.ldr + n0 : nullptr;
       const float brow = e.bias_row ? e.bias_row[m0 + r] : 0.0f;
       int j = 0;
-      for (; j + W <= cols; j += W) {
-        V v = V::load_unaligned(cr + j) + V(brow);
-        if (e.bias_col) v += V::load_unaligned(e.bias_col + n0 + j);
-        if (e.relu) v = xsimd::max(v, V(0.0f));
-        if (e.gelu) v = gelu_v(v);
-        if (rr) v += V::load_unaligned(rr + j);
-        v.store_unaligned(cr + j);
-      }
+      for (; j + W <= cols; j += W) epi_vector(V::load_unaligned(cr + j), e, m0 + r, n0 + j).store_unaligned(cr + j);
       for (; j < cols; j++) {
-        float v = cr[j] + brow;
+        float v = e.bias_row ? cr[j] + brow : cr[j];
         if (e.bias_col) v += e.bias_col[n0 + j];
         if (e.relu) v = std::max(v, 0.0f);
         if (e.gelu) v = gelu_scalar(v);
@@ -245,14 +266,15 @@ struct Body {
           const int rows = int(std::min<int64_t>(MR, m_hi - m0));
           float* ct = c + m0 * ldc + n0;
           if (nc == nv * W) {
-            ukernel_upto_nv<MR>(rows, nv, kc, a + m0 * lda + k0, lda, bp, ct, ldc, load);
+            ukernel_upto_nv<MR>(rows, nv, kc, a + m0 * lda + k0, lda, bp, ct, ldc, load,
+                                last ? &e : nullptr, m0, n0);
           } else {  // the last columns of N, not a whole vector
             if (load)
               for (int r = 0; r < rows; r++) std::memcpy(tmp + r * NR, ct + r * ldc, sizeof(float) * nc);
-            ukernel_upto_nv<MR>(rows, nv, kc, a + m0 * lda + k0, lda, bp, tmp, NR, load);
+            ukernel_upto_nv<MR>(rows, nv, kc, a + m0 * lda + k0, lda, bp, tmp, NR, load, nullptr, 0, 0);
             for (int r = 0; r < rows; r++) std::memcpy(ct + r * ldc, tmp + r * NR, sizeof(float) * nc);
+            if (last) epilogue(ct, ldc, rows, nc, e, m0, n0);
           }
-          if (last) epilogue(ct, ldc, rows, nc, e, m0, n0);
         }
       };
       if (order == Order::kb_outer) {
@@ -562,21 +584,30 @@ struct Body {
 
   static constexpr int BQ = Tr::ATT_BQ, BKV = Tr::ATT_BKV, BK = BKV * W, DC = Tr::ATT_DC;
 
-  // s[BQ][BK] = q rows . kt block ([hd][BK])
+  // s[BQ][NV vectors] = q rows . kt block ([hd][BK]): NV < BKV for a last key block that
+  // holds fewer keys.
+  template <int NV>
   static void att_scores(const float* const* qr, int hd, const float* kt, float* s) {
-    V acc[BQ][BKV];
+    V acc[BQ][NV];
     for (int i = 0; i < BQ; i++)
-      for (int v = 0; v < BKV; v++) acc[i][v] = V(0.0f);
+      for (int v = 0; v < NV; v++) acc[i][v] = V(0.0f);
     for (int j = 0; j < hd; j++) {
-      V kv[BKV];
-      for (int v = 0; v < BKV; v++) kv[v] = V::load_aligned(kt + j * BK + v * W);
+      V kv[NV];
+      for (int v = 0; v < NV; v++) kv[v] = V::load_aligned(kt + j * BK + v * W);
       for (int i = 0; i < BQ; i++) {
         const V qb(qr[i][j]);
-        for (int v = 0; v < BKV; v++) acc[i][v] = vfma(qb, kv[v], acc[i][v]);
+        for (int v = 0; v < NV; v++) acc[i][v] = vfma(qb, kv[v], acc[i][v]);
       }
     }
     for (int i = 0; i < BQ; i++)
-      for (int v = 0; v < BKV; v++) acc[i][v].store_aligned(s + i * BK + v * W);
+      for (int v = 0; v < NV; v++) acc[i][v].store_aligned(s + i * BK + v * W);
+  }
+  template <int NV = BKV>
+  static void att_scores_upto(int nv, const float* const* qr, int hd, const float* kt, float* s) {
+    if constexpr (NV > 1) {
+      if (nv < NV) return att_scores_upto<NV - 1>(nv, qr, hd, kt, s);
+    }
+    att_scores<NV>(qr, hd, kt, s);
   }
 
   // o[BQ][NC vectors] = o * alpha + p[BQ][nk] . v[nk][NC vectors]
@@ -679,11 +710,12 @@ struct Body {
         std::fill(o, o + BQ * hd, 0.0f);
         for (int kbk = 0; kbk < nkb; kbk++) {
           const int key0 = kbk * BK;
-          att_scores(qr, hd, kt + size_t(kbk) * hd * BK, s);
-          const bool add_bias = a.key_bias || (kbk == nkb - 1 && nkp != nk);
+          const int nkv = std::min(BK, nk - key0), nv = (nkv + W - 1) / W;  // keys, vectors
+          att_scores_upto(nv, qr, hd, kt + size_t(kbk) * hd * BK, s);
+          const bool add_bias = a.key_bias || nkv != nv * W;
           for (int i = 0; i < BQ; i++) {
             V mx(-INFINITY);
-            for (int v = 0; v < BKV; v++) {
+            for (int v = 0; v < nv; v++) {
               V x = V::load_aligned(s + i * BK + v * W) * vscale;
               if (add_bias) x += V::load_aligned(kbias + key0 + v * W);
               if (pair_log) {
@@ -699,7 +731,7 @@ struct Body {
             if (probe) mblk[i * nkb + kbk] = m;
             V sum(0.0f);
             const V vm(m);
-            for (int v = 0; v < BKV; v++) {
+            for (int v = 0; v < nv; v++) {
               V e = exp_nonpos(V::load_aligned(s + i * BK + v * W) - vm);
               if (pair_mul)
                 e *= xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + key0 + v * W));
@@ -709,7 +741,6 @@ struct Body {
             }
             lsum[i] = vfma(lsum[i], V(alpha[i]), sum);
           }
-          const int nkv = std::min(BK, nk - key0);
           const float* vb = a.v + int64_t(key0) * a.ldv + h * hd;
           for (int d0 = 0; d0 < hd; d0 += DC * W) {
             const int nc = std::min(DC, (hd - d0) / W);
@@ -727,7 +758,7 @@ struct Body {
             const float* li = lg + size_t(i) * nkp;
             for (int kbk = 0; kbk < nkb; kbk++) {
               const V f(std::exp(mblk[i * nkb + kbk] - mrow[i]) / lrow[i]);
-              for (int kk = kbk * BK; kk < (kbk + 1) * BK; kk += W)
+              for (int kk = kbk * BK; kk < std::min((kbk + 1) * BK, nk); kk += W)
                 vfma(V::load_aligned(li + kk), f, V::load_aligned(ps + kk)).store_aligned(ps + kk);
             }
           }

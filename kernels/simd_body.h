@@ -87,7 +87,7 @@ struct Body {
     p = vfma(p, t, V(1.421413741f));
     p = vfma(p, t, V(-0.284496736f));
     p = vfma(p, t, V(0.254829592f));
-    const V q = p * t * xsimd::exp(-(z * z));  // erfc(z)
+    const V q = p * t * exp_nonpos(-(z * z));  // erfc(z)
     const V erf_abs = one - q;
     const V erf = xsimd::select(v < V(0.0f), -erf_abs, erf_abs);
     return half * v * (one + erf);

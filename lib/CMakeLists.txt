@@ -1,6 +1,7 @@
 # The engine library: weights (GGUF), config, arena, model forward, streaming session, APIs.
 add_library(mut3r STATIC
   status.cpp
+  huge_pages.cpp
   mapped_file.cpp
   gguf.cpp
   model_config.cpp

@@ -34,27 +34,22 @@ Status MappedFile::open(const std::string& path, const char* what, std::string* 
     ::close(fd);
     if (m == MAP_FAILED) return fail(Status::io_error, "cannot map '" + path + "': " + std::strerror(errno));
     data_ = static_cast<const uint8_t*>(m);
-    size_ = mapped_ = size;
+    size_ = size;
     return Status::ok;
   }
-  constexpr size_t kHuge = size_t(2) << 20;
-  const size_t len = (size + kHuge - 1) / kHuge * kHuge;
-  void* m = mmap(nullptr, len, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
-  if (m == MAP_FAILED) {
+  if (!read_.allocate(size)) {
     ::close(fd);
-    return fail(Status::out_of_memory, "cannot allocate " + std::to_string(len) + " bytes for '" + path + "'");
+    return fail(Status::out_of_memory, "cannot allocate " + std::to_string(size) + " bytes for '" + path + "'");
   }
-#ifdef MADV_HUGEPAGE
-  madvise(m, len, MADV_HUGEPAGE);  // a hint: without transparent huge pages, 4 KiB pages
-#endif
+  uint8_t* m = static_cast<uint8_t*>(read_.data());
   size_t done = 0;
   while (done < size) {
-    const ssize_t r = pread(fd, static_cast<uint8_t*>(m) + done, std::min(size - done, size_t(1) << 26), off_t(done));
+    const ssize_t r = pread(fd, m + done, std::min(size - done, size_t(1) << 26), off_t(done));
     if (r < 0 && errno == EINTR) continue;
     if (r <= 0) {
       const std::string why = r < 0 ? std::strerror(errno) : "the file shrank while being read";
       ::close(fd);
-      munmap(m, len);
+      read_.release();
       return fail(Status::io_error, "cannot read '" + path + "': " + why);
     }
     done += size_t(r);
@@ -63,17 +58,17 @@ Status MappedFile::open(const std::string& path, const char* what, std::string* 
   posix_fadvise(fd, 0, 0, POSIX_FADV_DONTNEED);  // the page cache's copy is not needed again
 #endif
   ::close(fd);
-  mprotect(m, len, PROT_READ);  // immutable from here, as a mapping of the file would be
-  data_ = static_cast<const uint8_t*>(m);
+  read_.protect_read_only();  // immutable from here, as a mapping of the file would be
+  data_ = m;
   size_ = size;
-  mapped_ = len;
   return Status::ok;
 }
 
 void MappedFile::close() {
-  if (data_) munmap(const_cast<uint8_t*>(data_), mapped_);
+  if (data_ && !read_.data()) munmap(const_cast<uint8_t*>(data_), size_);
+  read_.release();
   data_ = nullptr;
-  size_ = mapped_ = 0;
+  size_ = 0;
 }
 
 }  // namespace mut3r

@@ -5,6 +5,7 @@
 #include <cstdint>
 #include <string>
 
+#include "huge_pages.h"
 #include "mut3r/status.h"
 
 namespace mut3r {
@@ -28,7 +29,7 @@ class MappedFile {
  private:
   const uint8_t* data_ = nullptr;
   size_t size_ = 0;
-  size_t mapped_ = 0;  // bytes of the mapping (the file's size, or that rounded up to 2 MiB)
+  HugePageBuffer read_;  // the file's bytes when read in (else empty: data_ maps the file)
 };
 
 }  // namespace mut3r

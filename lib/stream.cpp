@@ -5,6 +5,7 @@
 #include <new>
 
 #include "gguf.h"
+#include "huge_pages.h"
 #include "kernels.h"
 #include "model.h"
 #include "weights.h"
@@ -82,7 +83,7 @@ struct Stream::Impl {
   StreamOptions opt;
   Arena arena;
   StreamState state;
-  void* owned = nullptr;  // arena memory we allocated (null if the caller's)
+  HugePageBuffer owned;  // arena memory we allocated (empty if the caller's)
   uint8_t* base = nullptr;
   size_t bytes = 0;
   size_t persistent_mark = 0;
@@ -101,7 +102,6 @@ struct Stream::Impl {
     c.N = gh * gw;
     return c;
   }
-  ~Impl() { std::free(owned); }
 };
 
 Stream::Stream() = default;
@@ -222,12 +222,11 @@ Status Stream::create(const Model& model, const StreamOptions& opt, std::string*
                       std::to_string(im->bytes) + " needed");
     im->base = static_cast<uint8_t*>(opt.arena);
   } else {
-    im->owned = std::aligned_alloc(Arena::kAlign,
-                                   (im->bytes + Arena::kAlign - 1) / Arena::kAlign * Arena::kAlign);
-    if (!im->owned)
+    // On 2 MiB pages where the system gives them: every frame walks the whole arena.
+    if (!im->owned.allocate(im->bytes))
       return fail(err, Status::out_of_memory,
                   "cannot allocate an arena of " + std::to_string(im->bytes) + " bytes");
-    im->base = static_cast<uint8_t*>(im->owned);
+    im->base = static_cast<uint8_t*>(im->owned.data());
   }
   // Touch every page once now, so that no frame pays for first-touch page faults.
   std::memset(im->base, 0, im->bytes);

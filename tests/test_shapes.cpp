@@ -5,12 +5,14 @@
 #include <doctest/doctest.h>
 
 #include <cmath>
+#include <cstdint>
 #include <cstring>
 #include <random>
 #include <string>
 #include <vector>
 
 #include "arena.h"
+#include "huge_pages.h"
 #include "kernels.h"
 #include "model.h"
 #include "mut3r/mut3r.h"
@@ -301,4 +303,27 @@ TEST_CASE("shapes: the released 512 DPT architecture at 512x384 plans at most 12
     CHECK(bytes > size_t(512) * 384 * 11 * sizeof(float));
     CHECK(bytes <= size_t(128) << 20);
   }
+}
+
+TEST_CASE("arena memory: whole 2 MiB pages on a 2 MiB boundary, zeroed, writable, released") {
+  constexpr size_t kPage = size_t(2) << 20;
+  mut3r::HugePageBuffer b;
+  CHECK_FALSE(b.allocate(0));
+  CHECK(b.data() == nullptr);
+  for (size_t bytes : {size_t(1), kPage, kPage + 1, 5 * kPage - 3}) {
+    CAPTURE(bytes);
+    REQUIRE(b.allocate(bytes));
+    CHECK(reinterpret_cast<uintptr_t>(b.data()) % kPage == 0);
+    CHECK(b.size() == (bytes + kPage - 1) / kPage * kPage);
+    auto* p = static_cast<unsigned char*>(b.data());
+    bool zero = true;
+    for (size_t i = 0; i < b.size(); i += 4093) zero = zero && p[i] == 0;
+    CHECK(zero);
+    p[0] = 1;
+    p[b.size() - 1] = 2;  // the last byte is ours
+    CHECK(p[b.size() - 1] == 2);
+  }
+  b.release();
+  CHECK(b.data() == nullptr);
+  CHECK(b.size() == 0);
 }

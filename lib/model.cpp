@@ -143,13 +143,14 @@ struct DecTags {
 void decoder_block_forward(Ctx& c, float* x, int nx, const float* y, int ny, const DecBlockW& W,
                            int heads, const int32_t* xpos, const int32_t* ypos,
                            const AttnGate& self_gate, const AttnGate& cross_gate,
-                           const DecTags& tags) {
+                           const DecTags& tags, bool self_attention_only = false) {
   ArenaScope scope(c.arena);
   const int C = int(W.attn.proj.out());
   float* xn = c.alloc(size_t(nx) * C);
   float* yn = c.alloc(size_t(ny) * C);
   layernorm(c, x, nx, C, W.norm1, xn);
   self_attention_forward(c, x, xn, nx, W.attn, heads, xpos, false, self_gate, tags.self);
+  if (self_attention_only) return;
   layernorm(c, y, ny, C, W.norm_y, yn);
   layernorm(c, x, nx, C, W.norm2, xn);
   Rope r;
@@ -230,6 +231,9 @@ struct DecoderGating {
   const float* state_key_bias = nullptr;  // [1+N] beta * ln(max(eps, 1 - g))
   const float* img_row_scale = nullptr;   // [1+N] (1 - g)^beta
   float* recv = nullptr;                  // [1+N] attention received, summed (probe), or null
+  // The pass only feeds recv (the two-pass probe): it stops after the image self-attention of
+  // the last aggregated layer, and out is not written.
+  bool probe_only = false;
 };
 
 struct DecoderOut {
@@ -273,6 +277,13 @@ void decoder_forward(Ctx& c, const StreamState& s, const float* state_in, const 
       if (gp.img) img_cross.row_scale = gate.img_row_scale;
     }
     if (gate.recv && l >= gp.agg0 && l < gp.agg1) img_self.key_prob_sum = gate.recv;
+    if (gate.probe_only && l + 1 == gp.agg1) {
+      // Nothing after this layer's image self-attention reaches recv: not the state block,
+      // not the image block's cross-attention and MLP, not the later layers.
+      decoder_block_forward(c, F, n, Sx, S, c.w.dec[size_t(l)], cfg.dec_heads, s.img_pos,
+                            s.state_pos, img_self, img_cross, it, /*self_attention_only=*/true);
+      return;
+    }
     copy(c, Snext, Sx, size_t(S) * Cd);
     decoder_block_forward(c, Snext, S, F, n, c.w.dec_state[size_t(l)], cfg.state_heads,
                           s.state_pos, s.img_pos, AttnGate(), state_cross, st);
@@ -943,6 +954,7 @@ void frame_forward(Ctx& c, StreamState* s, const float* image_chw, int t) {
     if (!c.plan()) std::memset(recv, 0, sizeof(float) * size_t(N + 1));
     DecoderGating probe;
     probe.recv = recv;
+    probe.probe_only = true;
     timer.next(&s->timing.probe_ms);
     decoder_forward(c, *s, s->state, ptok_in, enc_out, d, probe);
     motion_score(c, recv, g, "g");

@@ -205,6 +205,23 @@ TEST_CASE("MUT3R invariants: a non-constant g moves the outputs; each gate only 
   CHECK_FALSE(same(f[0].taps.at("dec_img_layer.1"), plain[0].taps.at("dec_img_layer.1")));
 }
 
+TEST_CASE("MUT3R: the two-pass probe, which stops after the last aggregated layer, scores as a full ungated pass") {
+  // Frame 0 of streaming mode runs the whole ungated decoder and scores it (g_next); frame 0
+  // of two-pass mode scores the same ungated decoder from its shortened probe pass (g).
+  for (int a0 = 0; a0 < 4; a0++)
+    for (int a1 : {a0 + 1, 4}) {
+      CAPTURE(a0); CAPTURE(a1);
+      mut3r::GateOptions gate;
+      gate.agg_begin = a0;
+      gate.agg_end = a1;
+      const auto two = run(tiny_dpt(), gate, 1);
+      gate.mode = mut3r::GateMode::streaming;
+      const auto stream = run(tiny_dpt(), gate, 1);
+      REQUIRE(two[0].gated);
+      CHECK(same(two[0].taps.at("g"), stream[0].taps.at("g_next")));
+    }
+}
+
 TEST_CASE("MUT3R options are validated") {
   const auto img0 = test::load_npy(test::golden("tiny-dpt") + "/inputs/img_000.npy");
   mut3r::StreamOptions opt;

@@ -252,7 +252,7 @@ void bench_attention(const char* only) {
 
 void bench_conv(const char* only) {
   if (!want(only, "conv")) return;
-  std::printf("\nconv2d [Cin -> Cout, k, H x W] (512x384 DPT)   ms  GFLOP/s  %%peak\n");
+  std::printf("\nconv2d [Cin -> Cout, k, H x W] (512x384 DPT)   ms  GFLOP/s  %%peak   Q8_0 ms   GOP/s  x f32\n");
   struct Cv { int cin, cout, k, h, w; bool relu_in; const char* what; };
   const Cv shapes[] = {
       {256, 256, 3, 96, 128, true, "refinenet 1/4"}, {256, 256, 3, 192, 256, true, "refinenet 1/2"},
@@ -272,9 +272,22 @@ void bench_conv(const char* only) {
     a.relu_input = c.relu_in;
     const double t = best_seconds([&] { k::conv2d(a); });
     const double gf = 2.0 * c.cout * c.cin * c.k * c.k * double(c.h) * c.w / t * 1e-9;
+    // The same weights as the converter stores them for --type q8_0: tap-major, Q8_0 blocks.
+    const int64_t K = int64_t(c.cin) * c.k * c.k;
+    std::vector<float> wt(w.size());
+    for (int o = 0; o < c.cout; o++)
+      for (int i = 0; i < c.cin; i++)
+        for (int t2 = 0; t2 < c.k * c.k; t2++) wt[size_t(o) * K + size_t(t2) * c.cin + i] = w[(size_t(o) * c.cin + i) * c.k * c.k + t2];
+    const auto wq = to_q8(wt);
+    k::Conv2dArgs aq = a;
+    aq.weight = k::Matrix{k::WeightType::q8_0, wq.data(), c.cout, K};
+    std::vector<unsigned char> scratch(k::conv2d_scratch_bytes(aq));
+    aq.scratch = scratch.data();
+    const double tq = best_seconds([&] { k::conv2d(aq); });
     char name[80];
     std::snprintf(name, sizeof name, "%4d -> %3d, %dx%d, %3d x %3d %s", c.cin, c.cout, c.k, c.k, c.h, c.w, c.what);
-    std::printf("%-44s %8.2f %8.1f %5.0f%%\n", name, t * 1e3, gf, 100.0 * gf / g_peak_f32);
+    std::printf("%-44s %8.2f %8.1f %5.0f%% %9.2f %7.1f %5.2fx\n", name, t * 1e3, gf, 100.0 * gf / g_peak_f32,
+                tq * 1e3, gf * t / tq, t / tq);
   }
   std::printf("\nconv_transpose k = s, upsample x2 (align_corners)  ms  GFLOP/s\n");
   for (int kk : {4, 2}) {

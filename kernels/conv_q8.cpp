@@ -1,13 +1,14 @@
-// conv2d() with Q8_0 weights: the int8 path of linear() over rows gathered per tap.
+// conv2d() with Q8_0 weights: the int8 path of linear() over the input pixels under each tap.
 //
 // The weight is tap-major ([Cout][ky][kx][Cin], Cin a multiple of 32), so a Q8_0 block is 32
 // input channels at one tap, and the row of an output pixel is made of whole quantized input
 // pixels: the input is quantized once per pixel (not once per tap: a 3x3 convolution would
-// quantize every value nine times), then each chunk of output pixels copies the blocks of
-// the pixels under its taps (zero blocks, scale 0, in the padding). The GEMM takes the weights
-// as its activation side and the gathered pixels as its weight side, so that it writes
-// [Cout, pixels] straight into the channel planes, with the bias, ReLU and residual in its
-// tile epilogue. The active variant's own quantizer, weight conversion and GEMM run it.
+// quantize every value nine times), and the GEMM reads each output pixel's row as one run of
+// blocks per tap, straight from the quantized input (a zero block, scale 0, in the padding;
+// Q8Rows), so nothing is gathered. The GEMM takes the weights as its activation side and the
+// pixels as its weight side, so that it writes [Cout, pixels] straight into the channel planes,
+// with the bias, ReLU and residual in its tile epilogue. The active variant's own quantizer,
+// weight conversion and GEMM run it.
 #include <algorithm>
 #include <cstring>
 
@@ -18,37 +19,56 @@ namespace mut3r {
 namespace kernels {
 namespace {
 
-constexpr int64_t kChunkPixels = 1024;  // output pixels per GEMM call
-constexpr int64_t kQuantPixels = 16;    // input pixels transposed and quantized at a time
+constexpr int64_t kQuantPixels = 16;  // input pixels transposed and quantized at a time
 
 size_t align64(size_t n) { return (n + 63) / 64 * 64; }
 
 // Scratch: the weights as quantized activations [Cout][K] (+ scales), the quantized input
-// [in pixels][Cin / 32 blocks], the gathered rows of one chunk [chunk][K / 32 blocks], and per
-// thread the transposition buffer [kQuantPixels][Cin] of the quantizer.
+// [in pixels][Cin / 32 blocks], one pixel of zero blocks (the padding), and per thread the
+// transposition buffer [kQuantPixels][Cin] of the quantizer.
 struct Plan {
-  int64_t in_pix, K, chunk;
-  size_t w_bytes, in_bytes, rows_bytes, tr_bytes;
-  size_t total() const { return w_bytes + in_bytes + rows_bytes + tr_bytes; }
+  int64_t in_pix, K;
+  size_t w_bytes, in_bytes, zero_bytes, tr_bytes;
+  size_t total() const { return w_bytes + in_bytes + zero_bytes + tr_bytes; }
 };
 
 Plan plan_of(const Conv2dArgs& a) {
   Plan p;
   p.in_pix = int64_t(a.h_in) * a.w_in;
   p.K = int64_t(a.k) * a.k * a.c_in;
-  p.chunk = std::min<int64_t>(kChunkPixels, int64_t(a.h_out) * a.w_out);
   p.w_bytes = align64(q8_act_bytes(a.c_out, p.K));
   p.in_bytes = align64(size_t(p.in_pix) * size_t(a.c_in / kQ8Block) * sizeof(BlockQ8_0));
-  p.rows_bytes = align64(size_t(p.chunk) * size_t(p.K / kQ8Block) * sizeof(BlockQ8_0));
+  p.zero_bytes = align64(size_t(a.c_in / kQ8Block) * sizeof(BlockQ8_0));
   p.tr_bytes = align64(size_t(kQuantPixels) * size_t(a.c_in) * sizeof(float)) * size_t(max_threads());
   return p;
 }
+
+// Row r of the GEMM's weight side (output pixel r of the band): per tap, the quantized input
+// pixel under it, or the zero blocks outside the input.
+struct PixelRows {
+  const BlockQ8_0* qin;
+  const BlockQ8_0* zero;
+  int k, s, pad, row_shift, w_out, h_in, w_in, nbc;
+  static void row(const Q8Rows& w, int64_t r, const BlockQ8_0** seg) {
+    const PixelRows& p = *static_cast<const PixelRows*>(w.user);
+    const int oy = int(r / p.w_out), ox = int(r % p.w_out);
+    for (int ky = 0; ky < p.k; ky++) {
+      const int iy = oy * p.s + p.row_shift - p.pad + ky;
+      for (int kx = 0; kx < p.k; kx++) {
+        const int ix = ox * p.s - p.pad + kx;
+        seg[ky * p.k + kx] = iy < 0 || iy >= p.h_in || ix < 0 || ix >= p.w_in
+                                 ? p.zero
+                                 : p.qin + (int64_t(iy) * p.w_in + ix) * p.nbc;
+      }
+    }
+  }
+};
 
 }  // namespace
 
 bool conv2d_q8_applies(const Conv2dArgs& a) {
   return a.weight.type == WeightType::q8_0 && a.c_in > 0 && a.c_in % kQ8Block == 0 &&
-         a.k > 0 && a.weight.rows == a.c_out && a.weight.cols == int64_t(a.k) * a.k * a.c_in &&
+         a.k > 0 && a.k * a.k <= kQ8MaxSegs && a.weight.rows == a.c_out && a.weight.cols == int64_t(a.k) * a.k * a.c_in &&
          a.h_in > 0 && a.w_in > 0 && a.h_out > 0 && a.w_out > 0 && a.c_out > 0;
 }
 
@@ -62,9 +82,10 @@ void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
   uint8_t* base = static_cast<uint8_t*>(a.scratch);
   const Q8Act wa = q8_act_view(base, a.c_out, p.K);
   BlockQ8_0* qin = reinterpret_cast<BlockQ8_0*>(base + p.w_bytes);
-  BlockQ8_0* rows = reinterpret_cast<BlockQ8_0*>(base + p.w_bytes + p.in_bytes);
-  float* tr_all = reinterpret_cast<float*>(base + p.w_bytes + p.in_bytes + p.rows_bytes);
+  BlockQ8_0* zero = reinterpret_cast<BlockQ8_0*>(base + p.w_bytes + p.in_bytes);
+  float* tr_all = reinterpret_cast<float*>(base + p.w_bytes + p.in_bytes + p.zero_bytes);
   const size_t tr_stride = p.tr_bytes / size_t(max_threads()) / sizeof(float);
+  std::memset(zero, 0, sizeof(BlockQ8_0) * size_t(nbc));
 
   // 1. The weights as the GEMM's activation side; each input pixel's channels to Q8_0 blocks
   //    (ReLU first if asked).
@@ -89,34 +110,21 @@ void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
     }
   }
 
-  // 2. Chunks of output pixels: gather their rows, multiply into the output planes.
+  // 2. [Cout, pixels] = weights . (pixels under the taps)^T, into the output planes.
+  const PixelRows pr{qin, zero, k, s, a.pad, row_shift, a.w_out, a.h_in, a.w_in, nbc};
+  Q8Rows rows;
+  rows.n = HWo;
+  rows.nbk = nbk;
+  rows.segs = k * k;
+  rows.run = nbc;
+  rows.row = &PixelRows::row;
+  rows.user = &pr;
   Epi e;
   e.bias_row = a.bias;
   e.relu = a.relu_output;
+  e.res = a.residual;
   e.ldr = HWo;
-  for (int64_t c0 = 0; c0 < HWo; c0 += p.chunk) {
-    const int64_t nc = std::min(p.chunk, HWo - c0);
-#pragma omp parallel for schedule(static) num_threads(threads_for(double(nc) * p.K * 4))
-    for (int64_t i = 0; i < nc; i++) {
-      const int64_t pix = c0 + i;
-      const int oy = int(pix / a.w_out), ox = int(pix % a.w_out);
-      BlockQ8_0* row = rows + i * nbk;
-      for (int ky = 0; ky < k; ky++) {
-        const int iy = oy * s + row_shift - a.pad + ky;
-        for (int kx = 0; kx < k; kx++) {
-          const int ix = ox * s - a.pad + kx;
-          BlockQ8_0* dst = row + (ky * k + kx) * nbc;
-          if (iy < 0 || iy >= a.h_in || ix < 0 || ix >= a.w_in)
-            std::memset(dst, 0, sizeof(BlockQ8_0) * size_t(nbc));  // scale 0
-          else
-            std::memcpy(dst, qin + (int64_t(iy) * a.w_in + ix) * nbc, sizeof(BlockQ8_0) * size_t(nbc));
-        }
-      }
-    }
-    const Matrix pixels{WeightType::q8_0, rows, nc, p.K};
-    e.res = a.residual ? a.residual + c0 : nullptr;
-    isa.q8_gemm(wa, a.c_out, pixels, e, false, a.out + c0, out_plane);
-  }
+  isa.q8_gemm(wa, a.c_out, rows, e, false, a.out, out_plane);
 }
 
 size_t conv2d_scratch_bytes(const Conv2dArgs& a) {

@@ -14,7 +14,7 @@ void q8_linear_avxvnni(const float* x, int64_t M, int64_t ldx, const Matrix& W, 
 double q8_peak_avxvnni(int threads);
 void q8_quantize_blocks_avxvnni(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out);
 void q8_act_from_blocks_avxvnni(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
-void q8_gemm_avxvnni(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c, float* c,
+void q8_gemm_avxvnni(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
                      int64_t ldc);
 
 namespace {

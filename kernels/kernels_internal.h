@@ -102,6 +102,19 @@ struct Q8Act {
   float* d = nullptr;
   int64_t Kp = 0;  // padded row length (multiple of 32)
 };
+// The int8 GEMM's weight side: N rows of nbk Q8_0 blocks, each row made of `segs` runs of
+// `run` contiguous blocks (segs * run = nbk). A matrix is one run per row (q8_rows_of); the
+// convolution's row of an output pixel is the quantized input pixels under its taps, one run of
+// Cin / 32 blocks per tap, read where they are instead of copied into a gathered matrix.
+constexpr int kQ8MaxSegs = 64;
+struct Q8Rows {
+  int64_t n = 0, nbk = 0;
+  int segs = 1, run = 0;
+  // seg[0 .. segs): where row r's runs start.
+  void (*row)(const Q8Rows& w, int64_t r, const BlockQ8_0** seg) = nullptr;
+  const void* user = nullptr;
+};
+Q8Rows q8_rows_of(const Matrix& W);  // W: Q8_0, W.cols a multiple of 32
 size_t q8_act_bytes(int64_t M, int64_t K);
 Q8Act q8_act_view(void* scratch, int64_t M, int64_t K);
 // Scalar quantizer (the reference) and the scalar int8 GEMM: y = epilogue(dot(q_x, q_w)).
@@ -111,7 +124,7 @@ void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* 
 // The generic variant's IsaTable::q8_quantize_blocks, q8_act_from_blocks and q8_gemm.
 void q8_quantize_blocks_generic(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out);
 void q8_act_from_blocks_generic(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
-void q8_gemm_generic(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c,
+void q8_gemm_generic(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c,
                      float* c, int64_t ldc);
 
 // --- dispatch --------------------------------------------------------------------------------
@@ -151,10 +164,10 @@ struct IsaTable {
   //    as fp16 as in any Q8_0 tensor);
   //  - q8_act_from_blocks (one thread): Q8_0 rows as quantized activations, in this variant's
   //    representation (the VNNI paths store q + 128);
-  //  - q8_gemm: C[M, W.rows] = epilogue(a . W^T), C starting from its contents if load_c.
+  //  - q8_gemm: C[M, w.n] = epilogue(a . w^T), C starting from its contents if load_c.
   void (*q8_quantize_blocks)(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out);
   void (*q8_act_from_blocks)(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
-  void (*q8_gemm)(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c, float* c,
+  void (*q8_gemm)(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
                   int64_t ldc);
 };
 

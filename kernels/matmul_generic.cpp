@@ -93,6 +93,17 @@ void linear_generic(const float* x, int64_t M, int64_t ldx, const Matrix& W, con
   }
 }
 
+Q8Rows q8_rows_of(const Matrix& W) {
+  Q8Rows r;
+  r.n = W.rows;
+  r.nbk = r.run = W.cols / kQ8Block;
+  r.user = W.data;
+  r.row = [](const Q8Rows& w, int64_t row, const BlockQ8_0** seg) {
+    seg[0] = static_cast<const BlockQ8_0*>(w.user) + row * w.nbk;
+  };
+  return r;
+}
+
 size_t q8_act_bytes(int64_t M, int64_t K) {
   const int64_t Kp = (K + kQ8Block - 1) / kQ8Block * kQ8Block;
   // q, then (64-byte aligned) the float scales, plus room to align the start.
@@ -180,21 +191,22 @@ void q8_act_from_blocks_generic(const BlockQ8_0* w, int64_t M, int64_t nbk, cons
     }
 }
 
-void q8_gemm_generic(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c,
+void q8_gemm_generic(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c,
                      float* c, int64_t ldc) {
-  const int64_t N = W.rows, nb = W.cols / kQ8Block;
-  const BlockQ8_0* wb = static_cast<const BlockQ8_0*>(W.data);
-#pragma omp parallel for collapse(2) schedule(static) num_threads(threads_for(double(M) * N * W.cols))
-  for (int64_t m = 0; m < M; m++) {
-    for (int64_t n = 0; n < N; n++) {
+  const int64_t N = w.n, nb = w.nbk;
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(M) * N * nb * kQ8Block))
+  for (int64_t n = 0; n < N; n++) {
+    const BlockQ8_0* seg[kQ8MaxSegs];
+    w.row(w, n, seg);
+    for (int64_t m = 0; m < M; m++) {
       const int8_t* q = a.q + m * a.Kp;
       const float* d = a.d + m * (a.Kp / kQ8Block);
       float acc = 0.0f;
       for (int64_t b = 0; b < nb; b++) {
-        const BlockQ8_0& w = wb[n * nb + b];
+        const BlockQ8_0& wb = seg[b / w.run][b % w.run];
         int32_t s = 0;
-        for (int j = 0; j < kQ8Block; j++) s += int32_t(q[b * kQ8Block + j]) * int32_t(w.qs[j]);
-        acc += float(s) * (d[b] * fp16_bits_to_fp32(w.d));
+        for (int j = 0; j < kQ8Block; j++) s += int32_t(q[b * kQ8Block + j]) * int32_t(wb.qs[j]);
+        acc += float(s) * (d[b] * fp16_bits_to_fp32(wb.d));
       }
       if (e.bias_row) acc += e.bias_row[m];
       if (e.bias_col) acc += e.bias_col[n];
@@ -213,7 +225,7 @@ void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* 
   Epi e;
   e.bias_col = bias;
   e.gelu = ep == Epilogue::gelu;
-  q8_gemm_generic(a, M, W, e, ep == Epilogue::residual, y, ldy);
+  q8_gemm_generic(a, M, q8_rows_of(W), e, ep == Epilogue::residual, y, ldy);
 }
 
 }  // namespace kernels

@@ -39,34 +39,41 @@ struct Q8Gemm {
   using VF = typename P::VF;
   static_assert(P::OFFSET || P::CVT_BIAS == 0, "the start values live in the OFFSET panel");
 
-  // Panel for columns n0..n0+nc and Q8 blocks b0..b0+nb (columns from nc up to the next
-  // multiple of L are zero; the panel's row stride stays NR):
+  // Panel for columns n0..n0+nc (rows of w) and Q8 blocks b0..b0+nb (columns from nc up to the
+  // next multiple of L are zero; the panel's row stride stays NR):
   //   bq[(bb * 8 + g) * NR + j] = bytes 4g..4g+3 of block b0+bb of row n0+j (int32 lanes)
   //   bd[bb * NR + j] = that block's scale
   //   bs[bb * NR + j] = the int32 accumulators' start value (OFFSET only): -128 * sum of the
   //                     block's bytes, plus the policy's CVT_BIAS
-  static void pack(const BlockQ8_0* w, int64_t nbk, int64_t n0, int nc, int64_t b0, int nb,
-                   int32_t* bq, float* bd, int32_t* bs) {
+  static void pack(const Q8Rows& w, int64_t n0, int nc, int64_t b0, int nb, int32_t* bq, float* bd,
+                   int32_t* bs) {
     const int ncp = (nc + L - 1) / L * L;
     alignas(64) uint16_t dh[KCB * NR];  // the scales as stored (fp16), converted at the end
+    const BlockQ8_0* seg[P::TG][kQ8MaxSegs];
+    const int seg0 = int(b0 / w.run), off0 = int(b0 % w.run);
     int j = 0;
     // Groups of TG rows, each read front to back: a few sequential streams at a time, which
     // the hardware prefetchers follow (one block of every row of the panel in turn is not).
     for (; j + P::TG <= nc; j += P::TG) {
-      const BlockQ8_0* rows = w + (n0 + j) * nbk + b0;
+      for (int t = 0; t < P::TG; t++) w.row(w, n0 + j + t, seg[t]);
+      int si = seg0, off = off0;
       for (int bb = 0; bb < nb; bb++) {
         const uint8_t* src[P::TG];
         for (int t = 0; t < P::TG; t++) {
-          src[t] = reinterpret_cast<const uint8_t*>(rows[t * nbk + bb].qs);
-          dh[bb * NR + j + t] = rows[t * nbk + bb].d;
+          const BlockQ8_0& blk = seg[t][si][off];
+          src[t] = reinterpret_cast<const uint8_t*>(blk.qs);
+          dh[bb * NR + j + t] = blk.d;
         }
         P::transpose_groups(src, bq + int64_t(bb) * 8 * NR + j, NR, bs + bb * NR + j);
+        if (++off == w.run) { off = 0; si++; }
       }
     }
     // The last rows (fewer than TG), then zero columns up to a whole vector.
     for (; j < ncp; j++) {
+      if (j < nc) w.row(w, n0 + j, seg[0]);
+      int si = seg0, off = off0;
       for (int bb = 0; bb < nb; bb++) {
-        const BlockQ8_0* blk = j < nc ? w + (n0 + j) * nbk + b0 + bb : nullptr;
+        const BlockQ8_0* blk = j < nc ? &seg[0][si][off] : nullptr;
         int32_t sum = 0;
         for (int g = 0; g < 8; g++) {
           int32_t v = 0;
@@ -78,6 +85,7 @@ struct Q8Gemm {
         }
         dh[bb * NR + j] = blk ? blk->d : uint16_t(0);
         bs[bb * NR + j] = -128 * sum;
+        if (++off == w.run) { off = 0; si++; }
       }
     }
     for (int bb = 0; bb < nb; bb++) {
@@ -208,7 +216,7 @@ struct Q8Gemm {
     Epi e;
     e.bias_col = bias;
     e.gelu = ep == Epilogue::gelu;
-    run(x, M, ldx, q8_act_view(scratch, M, W.cols), W, e, ep == Epilogue::residual, y, ldy);
+    run(x, M, ldx, q8_act_view(scratch, M, W.cols), q8_rows_of(W), e, ep == Epilogue::residual, y, ldy);
   }
 
   // The pieces the convolution uses (IsaTable::q8_quantize_blocks, q8_act_from_blocks,
@@ -241,18 +249,16 @@ struct Q8Gemm {
         for (int j = 0; j < kQ8Block; j++) q[j] = int8_t(P::OFFSET ? blk.qs[j] ^ 0x80 : blk.qs[j]);
       }
   }
-  // C = epilogue(a . W^T), from C's contents if load_c.
-  static void gemm(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c, float* c,
+  // C = epilogue(a . w^T), from C's contents if load_c.
+  static void gemm(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
                    int64_t ldc) {
-    run(nullptr, M, 0, a, W, e, load_c, c, ldc);
+    run(nullptr, M, 0, a, w, e, load_c, c, ldc);
   }
 
   // x null: qa already holds the quantized rows.
-  static void run(const float* x, int64_t M, int64_t ldx, const Q8Act& qa, const Matrix& W,
+  static void run(const float* x, int64_t M, int64_t ldx, const Q8Act& qa, const Q8Rows& w,
                   const Epi& e, bool load_c, float* y, int64_t ldy) {
-    const int64_t N = W.rows, K = W.cols;
-    const int64_t nbk = K / kQ8Block;
-    const BlockQ8_0* w = static_cast<const BlockQ8_0*>(W.data);
+    const int64_t N = w.n, nbk = w.nbk, K = nbk * kQ8Block;
     const int64_t np = (N + NR - 1) / NR;
     const int nkb = int((nbk + KCB - 1) / KCB);
     const int kcb = int((nbk + nkb - 1) / nkb);
@@ -285,7 +291,7 @@ struct Q8Gemm {
         for (int64_t n0 = n_lo; n0 < n_hi; n0 += NR) {
           const int nc = int(std::min<int64_t>(NR, n_hi - n0));
           const int nv = (nc + L - 1) / L;
-          pack(w, nbk, n0, nc, b0, nb, bq, bd, bs);
+          pack(w, n0, nc, b0, nb, bq, bd, bs);
           for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR) {
             const int rows = int(std::min<int64_t>(MR, m_hi - m0));
             const int8_t* aq = qa.q + m0 * qa.Kp + b0 * kQ8Block;

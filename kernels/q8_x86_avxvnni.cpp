@@ -40,9 +40,9 @@ void q8_act_from_blocks_avxvnni(const BlockQ8_0* w, int64_t M, int64_t nbk, cons
   Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::act_from_blocks(w, M, nbk, a);
 }
 
-void q8_gemm_avxvnni(const Q8Act& a, int64_t M, const Matrix& W, const Epi& e, bool load_c, float* c,
+void q8_gemm_avxvnni(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
                      int64_t ldc) {
-  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::gemm(a, M, W, e, load_c, c, ldc);
+  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::gemm(a, M, w, e, load_c, c, ldc);
 }
 
 double q8_peak_avxvnni(int threads) {

@@ -197,7 +197,7 @@ struct Body {
   }
   // The epilogue on one vector of C (row m, columns n..n+W): bias, ReLU, GELU, residual, in
   // that order.
-  static V epi_vector(V v, const Epi& e, int64_t m, int64_t n) {
+  __attribute__((always_inline)) static inline V epi_vector(V v, const Epi& e, int64_t m, int64_t n) {
     if (e.bias_row) v += V(e.bias_row[m]);
     if (e.bias_col) v += V::load_unaligned(e.bias_col + n);
     if (e.relu) v = xsimd::max(v, V(0.0f));

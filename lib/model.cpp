@@ -284,13 +284,19 @@ void decoder_forward(Ctx& c, const StreamState& s, const float* state_in, const 
                             s.state_pos, img_self, img_cross, it, /*self_attention_only=*/true);
       return;
     }
-    copy(c, Snext, Sx, size_t(S) * Cd);
-    decoder_block_forward(c, Snext, S, F, n, c.w.dec_state[size_t(l)], cfg.state_heads,
-                          s.state_pos, s.img_pos, AttnGate(), state_cross, st);
+    // The state block of the layer before that one is not needed either: its output is read
+    // only by the last layer's image cross-attention.
+    const bool state_block = !(gate.probe_only && l + 2 == gp.agg1);
+    if (state_block) {
+      copy(c, Snext, Sx, size_t(S) * Cd);
+      decoder_block_forward(c, Snext, S, F, n, c.w.dec_state[size_t(l)], cfg.state_heads,
+                            s.state_pos, s.img_pos, AttnGate(), state_cross, st);
+    }
     decoder_block_forward(c, F, n, Sx, S, c.w.dec[size_t(l)], cfg.dec_heads, s.img_pos,
                           s.state_pos, img_self, img_cross, it);
-    std::swap(Sx, Snext);
     c.report("dec_img_layer", l, F, size_t(n) * Cd);
+    if (!state_block) continue;
+    std::swap(Sx, Snext);
     c.report("dec_state_layer", l, Sx, size_t(S) * Cd);
     if (out.hook1 && l + 1 == hook_layer(D, 1)) copy(c, out.hook1, F, size_t(n) * Cd);
     if (out.hook2 && l + 1 == hook_layer(D, 2)) copy(c, out.hook2, F, size_t(n) * Cd);

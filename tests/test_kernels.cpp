@@ -705,9 +705,34 @@ TEST_CASE("conv2d: kernel 1/3, stride 1/2, padding, fused ReLU and residual, eve
   });
 }
 
+TEST_CASE("conv2d: Q8_0 weights with more taps than the int8 path reads per row take the reference") {
+  // 9x9 = 81 taps > kQ8MaxSegs runs per row: no scratch asked, the float path gives the result.
+  const int cin = 32, cout = 3, h = 5, w = 6, kk = 9, pad = 4;
+  const int64_t K = int64_t(kk) * kk * cin;
+  std::mt19937 rng(3);
+  std::vector<k::BlockQ8_0> wq(size_t(cout) * K / 32);
+  std::vector<double> wd(size_t(cout) * K);
+  exact_q8_weights(rng, &wq, &wd);
+  const auto in = randn(size_t(cin) * h * w, 57);
+  k::Conv2dArgs a;
+  a.in = in.data(); a.c_in = cin; a.h_in = h; a.w_in = w;
+  a.weight = k::Matrix{k::WeightType::q8_0, wq.data(), cout, K};
+  a.k = kk; a.stride = 1; a.pad = pad;
+  a.c_out = cout; a.h_out = h; a.w_out = w;
+  CHECK(k::conv2d_scratch_bytes(a) == 0);
+  const auto ref = conv2d_reference(
+      in, cin, h, w, cout, kk, 1,
+      [&](int co, int ci, int ky, int kx) { return wd[size_t(co) * K + (ky * kk + kx) * cin + ci]; },
+      nullptr, false, false, nullptr);
+  std::vector<float> out(ref.size());
+  a.out = out.data();
+  k::conv2d(a);
+  CHECK(nmse(out.data(), ref.data(), ref.size()) < 1e-12);
+}
+
 TEST_CASE("conv2d: Q8_0 tap-major weights, int8 path with scratch, bands, every variant") {
   struct S { int cin, cout, h, w, kk, stride; };
-  // Cin in whole blocks; more output pixels than one GEMM chunk (630); stride 2; 1x1.
+  // Cin in whole blocks; 630 output pixels (many panels per thread); stride 2; 1x1.
   const S shapes[] = {{32, 5, 4, 7, 3, 1}, {64, 33, 5, 9, 3, 2}, {32, 3, 6, 3, 1, 1},
                       {96, 17, 3, 40, 3, 1}, {32, 7, 9, 70, 3, 1}};
   for_each_isa([&] {

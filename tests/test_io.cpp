@@ -159,7 +159,7 @@ TEST_CASE("npy round trip") {
     REQUIRE(mut3r::npy_read(p, &a, &err) == Status::ok);
     CHECK(a.shape == shape);
     REQUIRE(a.data.size() == v.size());
-    CHECK(memcmp(a.data.data(), v.data(), v.size() * 4) == 0);
+    CHECK((v.empty() || memcmp(a.data.data(), v.data(), v.size() * 4) == 0));  // bitwise: -0.0 too
   }
   // The textual shape numpy expects: "(7,)" for 1-d, "()" for 0-d.
   {

@@ -119,12 +119,7 @@ void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
   rows.run = nbc;
   rows.row = &PixelRows::row;
   rows.user = &pr;
-  Epi e;
-  e.bias_row = a.bias;
-  e.relu = a.relu_output;
-  e.res = a.residual;
-  e.ldr = HWo;
-  isa.q8_gemm(wa, a.c_out, rows, e, false, a.out, out_plane);
+  isa.q8_gemm(wa, a.c_out, rows, Epi::of_conv(a), false, a.out, out_plane);
 }
 
 size_t conv2d_scratch_bytes(const Conv2dArgs& a) {

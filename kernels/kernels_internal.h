@@ -2,6 +2,7 @@
 #pragma once
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 
 #include "kernels.h"
@@ -24,6 +25,9 @@ struct BlockQ8_0 {
 };
 static_assert(sizeof(BlockQ8_0) == 34, "Q8_0 block is 34 bytes");
 
+// GELU with the exact erf, as the original (the scalar form every kernel's tail uses).
+inline float gelu_exact(float v) { return 0.5f * v * (1.0f + std::erf(v * 0.70710678118654752440f)); }
+
 // What happens to a GEMM's C after the last K block: v = C + bias; relu; gelu; + res.
 struct Epi {
   const float* bias_col = nullptr;  // per output column
@@ -32,6 +36,33 @@ struct Epi {
   bool gelu = false;
   const float* res = nullptr;  // same layout as C, leading dimension ldr
   int64_t ldr = 0;
+
+  bool empty() const { return !bias_col && !bias_row && !relu && !gelu && !res; }
+  // One value of C (row m, column n) through it; the vector bodies do the same per vector.
+  float apply(float v, int64_t m, int64_t n) const {
+    if (bias_row) v += bias_row[m];
+    if (bias_col) v += bias_col[n];
+    if (relu) v = std::max(v, 0.0f);
+    if (gelu) v = gelu_exact(v);
+    if (res) v += res[m * ldr + n];
+    return v;
+  }
+  // linear(): the bias per output column, GELU if asked (a residual is C's start value).
+  static Epi of_linear(const float* bias, Epilogue ep) {
+    Epi e;
+    e.bias_col = bias;
+    e.gelu = ep == Epilogue::gelu;
+    return e;
+  }
+  // conv2d(): the bias per output channel (a row of C = [Cout, pixels]), ReLU, residual.
+  static Epi of_conv(const Conv2dArgs& a) {
+    Epi e;
+    e.bias_row = a.bias;
+    e.relu = a.relu_output;
+    e.res = a.residual;
+    e.ldr = int64_t(a.h_out) * a.w_out;
+    return e;
+  }
 };
 
 // The vector attention's largest query block (traits ATT_BQ), which its scratch bound
@@ -157,8 +188,8 @@ struct IsaTable {
   double (*peak_f32_gflops)(int threads);
   double (*peak_int8_gops)(int threads);
   // The int8 path's pieces, for the convolution (conv_q8.cpp), which multiplies its Q8_0
-  // weights as the activation side by the input pixels, quantized once and gathered per tap,
-  // as the weight side, so that the GEMM's output is already [Cout, pixels]:
+  // weights as the activation side by the input pixels, quantized once and read per tap
+  // (Q8Rows), as the weight side, so that the GEMM's output is already [Cout, pixels]:
   //  - q8_quantize_blocks (one thread): M rows of nbk * 32 floats to Q8_0 blocks, by this
   //    variant's quantizer (the same q and scales as quantizing activations; the scale stored
   //    as fp16 as in any Q8_0 tensor);

@@ -33,13 +33,11 @@ void weight_row_to_f32(const Matrix& W, int64_t r, float* out) {
 
 namespace {
 
-inline float gelu_erf(float v) { return 0.5f * v * (1.0f + std::erf(v * 0.70710678118654752440f)); }
-
 // y = epilogue(acc) for one output value (acc has the bias).
 inline void store_epilogue(float* y, float acc, Epilogue ep) {
   switch (ep) {
     case Epilogue::none: *y = acc; break;
-    case Epilogue::gelu: *y = gelu_erf(acc); break;
+    case Epilogue::gelu: *y = gelu_exact(acc); break;
     case Epilogue::residual: *y += acc; break;
   }
 }
@@ -208,24 +206,15 @@ void q8_gemm_generic(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, b
         for (int j = 0; j < kQ8Block; j++) s += int32_t(q[b * kQ8Block + j]) * int32_t(wb.qs[j]);
         acc += float(s) * (d[b] * fp16_bits_to_fp32(wb.d));
       }
-      if (e.bias_row) acc += e.bias_row[m];
-      if (e.bias_col) acc += e.bias_col[n];
       float& y = c[m * ldc + n];
-      float v = load_c ? y + acc : acc;
-      if (e.relu) v = std::max(v, 0.0f);
-      if (e.gelu) v = gelu_erf(v);
-      if (e.res) v += e.res[m * e.ldr + n];
-      y = v;
+      y = e.apply(load_c ? y + acc : acc, m, n);
     }
   }
 }
 
 void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* bias, float* y,
                        int64_t ldy, Epilogue ep) {
-  Epi e;
-  e.bias_col = bias;
-  e.gelu = ep == Epilogue::gelu;
-  q8_gemm_generic(a, M, q8_rows_of(W), e, ep == Epilogue::residual, y, ldy);
+  q8_gemm_generic(a, M, q8_rows_of(W), Epi::of_linear(bias, ep), ep == Epilogue::residual, y, ldy);
 }
 
 }  // namespace kernels

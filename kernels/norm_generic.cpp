@@ -35,7 +35,7 @@ void layernorm_generic(const float* x, int64_t rows, int64_t ldx, int64_t C, con
 
 void gelu_generic(float* x, int64_t n) {
 #pragma omp parallel for schedule(static) num_threads(threads_for(double(n) * 16))
-  for (int64_t i = 0; i < n; i++) x[i] = 0.5f * x[i] * (1.0f + std::erf(x[i] * 0.70710678118654752440f));
+  for (int64_t i = 0; i < n; i++) x[i] = gelu_exact(x[i]);
 }
 
 void silu_generic(const float* x, float* y, int64_t n) {

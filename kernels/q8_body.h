@@ -129,7 +129,7 @@ struct Q8Gemm {
         for (int r = 0; r < R; r++) acc[r][v] = P::fmaf(P::tofloat(s[r][v]), P::mulf(dw, da[r]), acc[r][v]);
       }
     }
-    if (ep && !B::epi_empty(*ep)) {  // the f32 body's epilogue, in registers
+    if (ep && !ep->empty()) {  // the f32 body's epilogue, in registers
       for (int r = 0; r < R; r++)
         for (int v = 0; v < V; v++)
           acc[r][v] = VF(B::epi_vector(typename B::V(acc[r][v]), *ep, m0 + r, n0 + v * L));
@@ -213,10 +213,8 @@ struct Q8Gemm {
   static void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                      float* y, int64_t ldy, Epilogue ep, void* scratch) {
     if (W.cols % kQ8Block != 0) return linear_generic(x, M, ldx, W, bias, y, ldy, ep, scratch);
-    Epi e;
-    e.bias_col = bias;
-    e.gelu = ep == Epilogue::gelu;
-    run(x, M, ldx, q8_act_view(scratch, M, W.cols), q8_rows_of(W), e, ep == Epilogue::residual, y, ldy);
+    run(x, M, ldx, q8_act_view(scratch, M, W.cols), q8_rows_of(W), Epi::of_linear(bias, ep),
+        ep == Epilogue::residual, y, ldy);
   }
 
   // The pieces the convolution uses (IsaTable::q8_quantize_blocks, q8_act_from_blocks,

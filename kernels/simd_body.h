@@ -36,8 +36,6 @@ namespace mut3r {
 namespace kernels {
 namespace {
 
-
-
 // Fused multiply-add a * b + c. xsimd 8.1 has no AVX-512 overload (its generic fallback is a
 // multiply and an add, which -ffp-contract=off keeps apart), so AVX-512 gets the intrinsic.
 template <class A>
@@ -65,8 +63,6 @@ template <class T>
 inline void peak_keep(T& v) {
   __asm__ volatile("" : "+m"(v));
 }
-
-inline float gelu_scalar(float v) { return 0.5f * v * (1.0f + std::erf(v * 0.70710678118654752440f)); }
 
 template <class Tr>
 struct Body {
@@ -161,7 +157,7 @@ struct Body {
   template <int R, int NV>
   static void store_tile(V (&acc)[R][NV], float* c, int64_t ldc, const Epi* ep, int64_t m0,
                          int64_t n0) {
-    if (ep && !epi_empty(*ep)) {
+    if (ep && !ep->empty()) {
       for (int r = 0; r < R; r++)
         for (int v = 0; v < NV; v++) acc[r][v] = epi_vector(acc[r][v], *ep, m0 + r, n0 + v * W);
     }
@@ -192,11 +188,8 @@ struct Body {
     ukernel<R, false, NV>(kc, a, lda, bp, c, ldc, load, ep, m0, n0);
   }
 
-  static bool epi_empty(const Epi& e) {
-    return !e.bias_col && !e.bias_row && !e.relu && !e.gelu && !e.res;
-  }
   // The epilogue on one vector of C (row m, columns n..n+W): bias, ReLU, GELU, residual, in
-  // that order.
+  // that order (Epi::apply for one value).
   __attribute__((always_inline)) static inline V epi_vector(V v, const Epi& e, int64_t m, int64_t n) {
     if (e.bias_row) v += V(e.bias_row[m]);
     if (e.bias_col) v += V::load_unaligned(e.bias_col + n);
@@ -208,21 +201,12 @@ struct Body {
 
   static void epilogue(float* c, int64_t ldc, int rows, int cols, const Epi& e, int64_t m0,
                        int64_t n0) {
-    if (epi_empty(e)) return;
+    if (e.empty()) return;
     for (int r = 0; r < rows; r++) {
       float* cr = c + r * ldc;
-      const float* rr = e.res ? e.res + (m0 + r) * e.ldr + n0 : nullptr;
-      const float brow = e.bias_row ? e.bias_row[m0 + r] : 0.0f;
       int j = 0;
       for (; j + W <= cols; j += W) epi_vector(V::load_unaligned(cr + j), e, m0 + r, n0 + j).store_unaligned(cr + j);
-      for (; j < cols; j++) {
-        float v = e.bias_row ? cr[j] + brow : cr[j];
-        if (e.bias_col) v += e.bias_col[n0 + j];
-        if (e.relu) v = std::max(v, 0.0f);
-        if (e.gelu) v = gelu_scalar(v);
-        if (rr) v += rr[j];
-        cr[j] = v;
-      }
+      for (; j < cols; j++) cr[j] = e.apply(cr[j], m0 + r, n0 + j);
     }
   }
 
@@ -364,7 +348,7 @@ struct Body {
             for (int j = 0; j < nr; j++) {
               float v = out[m * 4 + j] + (bias ? bias[n + j] : 0.0f);
               float& d = y[(m0 + m) * ldy + n + j];
-              if (ep == Epilogue::gelu) v = gelu_scalar(v);
+              if (ep == Epilogue::gelu) v = gelu_exact(v);
               if (ep == Epilogue::residual) v += d;
               d = v;
             }
@@ -379,10 +363,7 @@ struct Body {
   static void linear_typed(const float* x, int64_t M, int64_t ldx, const T* w, int64_t N,
                            int64_t K, const float* bias, float* y, int64_t ldy, Epilogue ep) {
     if (M <= 4) return gemv<T>(x, M, ldx, w, N, K, bias, y, ldy, ep);
-    Epi e;
-    e.bias_col = bias;
-    e.gelu = ep == Epilogue::gelu;
-    gemm(M, N, K, x, ldx, y, ldy, ep == Epilogue::residual, e,
+    gemm(M, N, K, x, ldx, y, ldy, ep == Epilogue::residual, Epi::of_linear(bias, ep),
          [&](int64_t n0, int nc, int64_t k0, int kc, float* bp) {
            pack_nk<T>(w + n0 * K + k0, K, nc, kc, bp);
          });
@@ -413,11 +394,7 @@ struct Body {
     const int64_t in_plane = a.in_plane ? a.in_plane : int64_t(a.h_in) * a.w_in;
     const int64_t out_plane = a.out_plane ? a.out_plane : HWo;
     const int row_shift = a.out_row0 * s - a.in_row0;  // output row y -> band row y*s + shift
-    Epi e;
-    e.bias_row = a.bias;
-    e.relu = a.relu_output;
-    e.res = a.residual;
-    e.ldr = HWo;
+    const Epi e = Epi::of_conv(a);
     const float* in = a.in;
     const bool relu_in = a.relu_input;
     auto pack = [&](int64_t n0, int nc, int64_t k0, int kc, float* bp) {
@@ -910,7 +887,7 @@ struct Body {
       split_range(n, team_id(), team_size(), W, &lo, &hi);
       int64_t i = lo;
       for (; i + W <= hi; i += W) gelu_v(V::load_unaligned(x + i)).store_unaligned(x + i);
-      for (; i < hi; i++) x[i] = gelu_scalar(x[i]);
+      for (; i < hi; i++) x[i] = gelu_exact(x[i]);
     }
   }
 

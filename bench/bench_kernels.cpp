@@ -16,6 +16,7 @@
 #include <string>
 #include <vector>
 
+#include "convert.h"
 #include "kernels.h"
 #include "kernels_internal.h"
 
@@ -140,7 +141,7 @@ void bench_linear(const char* only) {
     }
   }
   if (want(only, "q8")) {
-    std::printf("\nlinear Q8_0 (int8 path, incl. quantizing x)  ms   GOP/s  x f32  %%int8 peak\n");
+    std::printf("\nlinear Q8_0 (int8 path, incl. quantizing x)  ms   GOP/s  x f32  %%int8 peak  with bias\n");
     for (const Lin& s : kLinear) {
       const auto x = randn(size_t(s.M) * s.K, 1), w = randn(size_t(s.N) * s.K, 2, 0.05f);
       const auto wq = to_q8(w);
@@ -152,10 +153,16 @@ void bench_linear(const char* only) {
         k::linear(x.data(), s.M, s.K, W, nullptr, y.data(), s.N, k::Epilogue::none, scratch.data());
       });
       const double tf = best_seconds([&] { k::linear(x.data(), s.M, s.K, Wf, nullptr, y.data(), s.N); });
+      // The engine's layers all have a bias (applied in the tile epilogue): its cost, as a ratio.
+      const auto b = randn(size_t(s.N), 3);
+      const double tb = best_seconds([&] {
+        k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N, k::Epilogue::none, scratch.data());
+      });
       const double go = 2.0 * s.M * s.K * s.N / t * 1e-9;
       char name[64];
       std::snprintf(name, sizeof name, "%4d x %4d -> %4d %s", s.M, s.K, s.N, s.what);
-      std::printf("%-40s %8.2f %7.1f %5.2fx %6.0f%%\n", name, t * 1e3, go, tf / t, 100.0 * go / g_peak_int8);
+      std::printf("%-40s %8.2f %7.1f %5.2fx %6.0f%%     %5.2fx\n", name, t * 1e3, go, tf / t,
+                  100.0 * go / g_peak_int8, tb / t);
     }
   }
 }
@@ -272,13 +279,11 @@ void bench_conv(const char* only) {
     a.relu_input = c.relu_in;
     const double t = best_seconds([&] { k::conv2d(a); });
     const double gf = 2.0 * c.cout * c.cin * c.k * c.k * double(c.h) * c.w / t * 1e-9;
-    // The same weights as the converter stores them for --type q8_0: tap-major, Q8_0 blocks.
+    // The same weights as the converter stores them for --type q8_0 (tap-major Q8_0 blocks).
     const int64_t K = int64_t(c.cin) * c.k * c.k;
-    std::vector<float> wt(w.size());
-    for (int o = 0; o < c.cout; o++)
-      for (int i = 0; i < c.cin; i++)
-        for (int t2 = 0; t2 < c.k * c.k; t2++) wt[size_t(o) * K + size_t(t2) * c.cin + i] = w[(size_t(o) * c.cin + i) * c.k * c.k + t2];
-    const auto wq = to_q8(wt);
+    const mut3r::TensorSpec spec{"conv.weight", {c.cout, c.cin, c.k, c.k}, mut3r::TensorUse::conv};
+    std::vector<uint8_t> wq;
+    mut3r::encode_tensor(w.data(), spec, mut3r::GgmlType::q8_0, &wq);
     k::Conv2dArgs aq = a;
     aq.weight = k::Matrix{k::WeightType::q8_0, wq.data(), c.cout, K};
     std::vector<unsigned char> scratch(k::conv2d_scratch_bytes(aq));

@@ -523,13 +523,10 @@ float max_diff(const float* a, const float* b, size_t n) {
 
 }  // namespace
 
-// Needs the converted golden models and the engine; skipped if the GGUF is not there yet.
+// Needs the converted golden models (CTest runs convert_golden_models first: a fixture).
 TEST_CASE("C API: a golden model through the C interface") {
   const std::string path = golden_gguf("tiny-dpt");
-  if (!file_exists(path)) {
-    MESSAGE("skipped: " << path << " not found (run the convert_golden_models test first)");
-    return;
-  }
+  REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
   mut3r_model* m = nullptr;
   int rc = mut3r_model_load(path.c_str(), &m);
   REQUIRE_MESSAGE(rc == MUT3R_OK, mut3r_last_error());
@@ -765,13 +762,10 @@ TEST_CASE("C API header compiles as C") {
   }
 }
 
-// Needs the converted golden model; skipped if it is not there yet.
+// Needs the converted golden model (the convert_golden_models fixture).
 TEST_CASE("C API: weights read into memory give the mapped file's outputs, bit for bit") {
   const std::string path = golden_gguf("tiny-dpt-q8_0");
-  if (!file_exists(path)) {
-    MESSAGE("skipped: " << path << " not found (run the convert_golden_models test first)");
-    return;
-  }
+  REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
   mut3r_model* m = reinterpret_cast<mut3r_model*>(0x1);
   CHECK(mut3r_model_load_with(path.c_str(), 7, &m) == MUT3R_INVALID_ARGUMENT);
   CHECK(m == nullptr);

@@ -636,7 +636,6 @@ bool same_bits(const std::vector<float>& a, const std::vector<float>& b) {
   return a.size() == b.size() && std::memcmp(a.data(), b.data(), sizeof(float) * a.size()) == 0;
 }
 
-
 // conv2d's reference in double over a whole [cin, h, w] map (padding k/2): w(co, ci, ky, kx)
 // gives the weight, so that either layout can be read; bias and residual may be null.
 template <class Weight>
@@ -871,7 +870,6 @@ TEST_CASE("conv_transpose (kernel == stride) and bilinear x2 with align_corners,
     }
   });
 }
-
 
 TEST_CASE("conv2d and bilinear x2 by row bands: the whole map's values bit for bit, every variant") {
   struct S { int cin, cout, h, w, kk, stride; };

@@ -231,8 +231,7 @@ struct DecoderGating {
   const float* state_key_bias = nullptr;  // [1+N] beta * ln(max(eps, 1 - g))
   const float* img_row_scale = nullptr;   // [1+N] (1 - g)^beta
   float* recv = nullptr;                  // [1+N] attention received, summed (probe), or null
-  // The pass only feeds recv (the two-pass probe): it stops after the image self-attention of
-  // the last aggregated layer, and out is not written.
+  // The pass only feeds recv (the two-pass probe): see decoder_forward; out is not written.
   bool probe_only = false;
 };
 
@@ -258,7 +257,12 @@ void decoder_forward(Ctx& c, const StreamState& s, const float* state_in, const 
   copy(c, Sx, state_in, size_t(S) * Cd);
   c.report("dec_in_img", 0, F, size_t(n) * Cd);
   c.report("dec_in_state", 0, Sx, size_t(S) * Cd);
-  for (int l = 0; l < D; l++) {
+  // The two-pass probe feeds only recv, so it ends with the image self-attention of the last
+  // aggregated layer (nothing after it reaches the score), and skips the state block of the
+  // layer before, whose output only that last layer's cross-attention would read.
+  const GateParams& gp = c.gate;
+  const int layers = gate.probe_only ? gp.agg1 : D;
+  for (int l = 0; l < layers; l++) {
     // Both streams read the previous layer's pair: the state block sees the old F, then the
     // image block sees the old S (kept in Sx until the swap).
     DecTags st, it;
@@ -267,7 +271,6 @@ void decoder_forward(Ctx& c, const StreamState& s, const float* state_in, const 
       it = DecTags{"attn_dec0_self_qkv", "attn_dec0_cross_q", "attn_dec0_cross_k"};
     }
     AttnGate img_self, img_cross, state_cross;
-    const GateParams& gp = c.gate;
     if (gate.g && l >= gp.l0 && l < gp.l1) {
       if (gp.self) {
         img_self.pair_g = gate.g;
@@ -277,30 +280,23 @@ void decoder_forward(Ctx& c, const StreamState& s, const float* state_in, const 
       if (gp.img) img_cross.row_scale = gate.img_row_scale;
     }
     if (gate.recv && l >= gp.agg0 && l < gp.agg1) img_self.key_prob_sum = gate.recv;
-    if (gate.probe_only && l + 1 == gp.agg1) {
-      // Nothing after this layer's image self-attention reaches recv: not the state block,
-      // not the image block's cross-attention and MLP, not the later layers.
-      decoder_block_forward(c, F, n, Sx, S, c.w.dec[size_t(l)], cfg.dec_heads, s.img_pos,
-                            s.state_pos, img_self, img_cross, it, /*self_attention_only=*/true);
-      return;
-    }
-    // The state block of the layer before that one is not needed either: its output is read
-    // only by the last layer's image cross-attention.
-    const bool state_block = !(gate.probe_only && l + 2 == gp.agg1);
+    const bool probe_end = gate.probe_only && l == layers - 1;
+    const bool state_block = !(gate.probe_only && l >= layers - 2);
     if (state_block) {
       copy(c, Snext, Sx, size_t(S) * Cd);
       decoder_block_forward(c, Snext, S, F, n, c.w.dec_state[size_t(l)], cfg.state_heads,
                             s.state_pos, s.img_pos, AttnGate(), state_cross, st);
     }
     decoder_block_forward(c, F, n, Sx, S, c.w.dec[size_t(l)], cfg.dec_heads, s.img_pos,
-                          s.state_pos, img_self, img_cross, it);
+                          s.state_pos, img_self, img_cross, it, /*self_attention_only=*/probe_end);
+    if (state_block) std::swap(Sx, Snext);
+    if (gate.probe_only) continue;  // no layer outputs: the gated pass reports them
     c.report("dec_img_layer", l, F, size_t(n) * Cd);
-    if (!state_block) continue;
-    std::swap(Sx, Snext);
     c.report("dec_state_layer", l, Sx, size_t(S) * Cd);
     if (out.hook1 && l + 1 == hook_layer(D, 1)) copy(c, out.hook1, F, size_t(n) * Cd);
     if (out.hook2 && l + 1 == hook_layer(D, 2)) copy(c, out.hook2, F, size_t(n) * Cd);
   }
+  if (gate.probe_only) return;
   layernorm(c, F, n, Cd, c.w.dec_norm, out.f_out);
   layernorm(c, Sx, S, Cd, c.w.dec_norm_state, out.s_out);
 }

@@ -25,8 +25,13 @@ struct BlockQ8_0 {
 };
 static_assert(sizeof(BlockQ8_0) == 34, "Q8_0 block is 34 bytes");
 
+// Inline functions here that the ISA sources call are always inlined (MUT3R_ALWAYS_INLINE): an
+// out-of-line copy would be a weak symbol, and the linker could keep the one compiled with
+// AVX-512 or dotprod flags for every caller.
+#define MUT3R_ALWAYS_INLINE inline __attribute__((always_inline))
+
 // GELU with the exact erf, as the original (the scalar form every kernel's tail uses).
-inline float gelu_exact(float v) { return 0.5f * v * (1.0f + std::erf(v * 0.70710678118654752440f)); }
+MUT3R_ALWAYS_INLINE float gelu_exact(float v) { return 0.5f * v * (1.0f + std::erf(v * 0.70710678118654752440f)); }
 
 // What happens to a GEMM's C after the last K block: v = C + bias; relu; gelu; + res.
 struct Epi {
@@ -37,9 +42,9 @@ struct Epi {
   const float* res = nullptr;  // same layout as C, leading dimension ldr
   int64_t ldr = 0;
 
-  bool empty() const { return !bias_col && !bias_row && !relu && !gelu && !res; }
+  MUT3R_ALWAYS_INLINE bool empty() const { return !bias_col && !bias_row && !relu && !gelu && !res; }
   // One value of C (row m, column n) through it; the vector bodies do the same per vector.
-  float apply(float v, int64_t m, int64_t n) const {
+  MUT3R_ALWAYS_INLINE float apply(float v, int64_t m, int64_t n) const {
     if (bias_row) v += bias_row[m];
     if (bias_col) v += bias_col[n];
     if (relu) v = std::max(v, 0.0f);
@@ -48,14 +53,14 @@ struct Epi {
     return v;
   }
   // linear(): the bias per output column, GELU if asked (a residual is C's start value).
-  static Epi of_linear(const float* bias, Epilogue ep) {
+  MUT3R_ALWAYS_INLINE static Epi of_linear(const float* bias, Epilogue ep) {
     Epi e;
     e.bias_col = bias;
     e.gelu = ep == Epilogue::gelu;
     return e;
   }
   // conv2d(): the bias per output channel (a row of C = [Cout, pixels]), ReLU, residual.
-  static Epi of_conv(const Conv2dArgs& a) {
+  MUT3R_ALWAYS_INLINE static Epi of_conv(const Conv2dArgs& a) {
     Epi e;
     e.bias_row = a.bias;
     e.relu = a.relu_output;
@@ -72,7 +77,7 @@ constexpr int kAttMaxKeyBlock = 64;
 
 // Threads for a parallel region doing about `work` multiply-adds: tiny ops stay on one thread
 // (waking a team costs more than they do).
-inline int threads_for(double work) { return work < 32768.0 ? 1 : max_threads(); }
+MUT3R_ALWAYS_INLINE int threads_for(double work) { return work < 32768.0 ? 1 : max_threads(); }
 
 // This thread's number in the current team, and the team's size (0 and 1 outside one).
 // Internal linkage: every variant's source compiles its own copy with its own flags.

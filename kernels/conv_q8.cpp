@@ -19,17 +19,16 @@ namespace mut3r {
 namespace kernels {
 namespace {
 
-constexpr int64_t kQuantPixels = 16;  // input pixels transposed and quantized at a time
+constexpr int64_t kQuantPixels = 256;  // input pixels a thread quantizes at a time
 
 size_t align64(size_t n) { return (n + 63) / 64 * 64; }
 
 // Scratch: the weights as quantized activations [Cout][K] (+ scales), the quantized input
-// [in pixels][Cin / 32 blocks], one pixel of zero blocks (the padding), and per thread the
-// transposition buffer [kQuantPixels][Cin] of the quantizer.
+// [in pixels][Cin / 32 blocks] and one pixel of zero blocks (the padding).
 struct Plan {
   int64_t in_pix, K;
-  size_t w_bytes, in_bytes, zero_bytes, tr_bytes;
-  size_t total() const { return w_bytes + in_bytes + zero_bytes + tr_bytes; }
+  size_t w_bytes, in_bytes, zero_bytes;
+  size_t total() const { return w_bytes + in_bytes + zero_bytes; }
 };
 
 Plan plan_of(const Conv2dArgs& a) {
@@ -39,7 +38,6 @@ Plan plan_of(const Conv2dArgs& a) {
   p.w_bytes = align64(q8_act_bytes(a.c_out, p.K));
   p.in_bytes = align64(size_t(p.in_pix) * size_t(a.c_in / kQ8Block) * sizeof(BlockQ8_0));
   p.zero_bytes = align64(size_t(a.c_in / kQ8Block) * sizeof(BlockQ8_0));
-  p.tr_bytes = align64(size_t(kQuantPixels) * size_t(a.c_in) * sizeof(float)) * size_t(max_threads());
   return p;
 }
 
@@ -83,8 +81,6 @@ void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
   const Q8Act wa = q8_act_view(base, a.c_out, p.K);
   BlockQ8_0* qin = reinterpret_cast<BlockQ8_0*>(base + p.w_bytes);
   BlockQ8_0* zero = reinterpret_cast<BlockQ8_0*>(base + p.w_bytes + p.in_bytes);
-  float* tr_all = reinterpret_cast<float*>(base + p.w_bytes + p.in_bytes + p.zero_bytes);
-  const size_t tr_stride = p.tr_bytes / size_t(max_threads()) / sizeof(float);
   std::memset(zero, 0, sizeof(BlockQ8_0) * size_t(nbc));
 
   // 1. The weights as the GEMM's activation side; each input pixel's channels to Q8_0 blocks
@@ -99,14 +95,10 @@ void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
     wr.q += lo * wa.Kp;
     wr.d += lo * nbk;
     isa.q8_act_from_blocks(static_cast<const BlockQ8_0*>(a.weight.data) + lo * nbk, hi - lo, nbk, wr);
-    float* tr = tr_all + size_t(t) * tr_stride;
 #pragma omp for schedule(static)
     for (int64_t g = 0; g < nq; g++) {
       const int64_t p0 = g * kQuantPixels, np = std::min(kQuantPixels, p.in_pix - p0);
-      isa.transpose(a.in + p0, Cin, np, in_plane, tr, Cin);  // [Cin][np] -> [np][Cin]
-      if (a.relu_input)
-        for (int64_t i = 0; i < np * Cin; i++) tr[i] = std::max(tr[i], 0.0f);
-      isa.q8_quantize_blocks(tr, np, Cin, nbc, qin + p0 * nbc);
+      isa.q8_quantize_planes(a.in + p0, in_plane, np, nbc, a.relu_input, qin + p0 * nbc);
     }
   }
 

@@ -107,7 +107,7 @@ const IsaTable& isa_table_generic() {
       conv_transpose_k_eq_s_generic, upsample2x_bilinear_ac_generic,
       transpose_generic,
       "scalar",           peak_f32_generic,
-      peak_int8_generic,  q8_quantize_blocks_generic,
+      peak_int8_generic,  q8_quantize_planes_generic,
       q8_act_from_blocks_generic, q8_gemm_generic,
   };
   return t;

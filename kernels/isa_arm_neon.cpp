@@ -26,7 +26,7 @@ const IsaTable* isa_table_neon() {
     IsaTable r = Body<TraitsNeon>::table("neon", "neon-widening");
     using G = Q8Gemm<Q8NeonWiden, Body<TraitsNeon>>;
     r.peak_int8_gops = &G::peak;
-    r.q8_quantize_blocks = &G::quantize_blocks;
+    r.q8_quantize_planes = &G::quantize_planes;
     r.q8_act_from_blocks = &G::act_from_blocks;
     r.q8_gemm = &G::gemm;
     return r;

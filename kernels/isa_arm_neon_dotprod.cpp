@@ -26,7 +26,7 @@ const IsaTable* isa_table_neon_dotprod() {
     IsaTable r = Body<TraitsNeon>::table("neon-dotprod", "neon-sdot");
     using G = Q8Gemm<Q8NeonDot, Body<TraitsNeon>>;
     r.peak_int8_gops = &G::peak;
-    r.q8_quantize_blocks = &G::quantize_blocks;
+    r.q8_quantize_planes = &G::quantize_planes;
     r.q8_act_from_blocks = &G::act_from_blocks;
     r.q8_gemm = &G::gemm;
     return r;

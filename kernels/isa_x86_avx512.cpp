@@ -47,7 +47,7 @@ const IsaTable* isa_table_avx512() {
     IsaTable r = BodyAvx512::table("avx512", "avx512-vnni");
     using G = Q8Gemm<Q8Avx512Vnni, BodyAvx512>;
     r.peak_int8_gops = &G::peak;
-    r.q8_quantize_blocks = &G::quantize_blocks;
+    r.q8_quantize_planes = &G::quantize_planes;
     r.q8_act_from_blocks = &G::act_from_blocks;
     r.q8_gemm = &G::gemm;
     return r;

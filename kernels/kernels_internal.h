@@ -157,8 +157,9 @@ Q8Act q8_act_view(void* scratch, int64_t M, int64_t K);
 void q8_quantize_rows_generic(const float* x, int64_t M, int64_t ldx, int64_t K, const Q8Act& a);
 void q8_linear_generic(const Q8Act& a, int64_t M, const Matrix& W, const float* bias, float* y,
                        int64_t ldy, Epilogue ep);
-// The generic variant's IsaTable::q8_quantize_blocks, q8_act_from_blocks and q8_gemm.
-void q8_quantize_blocks_generic(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out);
+// The generic variant's IsaTable::q8_quantize_planes, q8_act_from_blocks and q8_gemm.
+void q8_quantize_planes_generic(const float* x, int64_t plane, int64_t n_pix, int nbc, bool relu,
+                                BlockQ8_0* out);
 void q8_act_from_blocks_generic(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
 void q8_gemm_generic(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c,
                      float* c, int64_t ldc);
@@ -195,13 +196,15 @@ struct IsaTable {
   // The int8 path's pieces, for the convolution (conv_q8.cpp), which multiplies its Q8_0
   // weights as the activation side by the input pixels, quantized once and read per tap
   // (Q8Rows), as the weight side, so that the GEMM's output is already [Cout, pixels]:
-  //  - q8_quantize_blocks (one thread): M rows of nbk * 32 floats to Q8_0 blocks, by this
-  //    variant's quantizer (the same q and scales as quantizing activations; the scale stored
-  //    as fp16 as in any Q8_0 tensor);
+  //  - q8_quantize_planes (one thread): n_pix pixels of nbc * 32 channel planes (channel c of
+  //    pixel p at x[c * plane + p]), ReLU first if asked, to a row of nbc Q8_0 blocks per pixel
+  //    (out[p * nbc + b]): the activations' rule, bit for bit, the scale stored as fp16 as in
+  //    any Q8_0 tensor;
   //  - q8_act_from_blocks (one thread): Q8_0 rows as quantized activations, in this variant's
   //    representation (the VNNI paths store q + 128);
   //  - q8_gemm: C[M, w.n] = epilogue(a . w^T), C starting from its contents if load_c.
-  void (*q8_quantize_blocks)(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out);
+  void (*q8_quantize_planes)(const float* x, int64_t plane, int64_t n_pix, int nbc, bool relu,
+                             BlockQ8_0* out);
   void (*q8_act_from_blocks)(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
   void (*q8_gemm)(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
                   int64_t ldc);

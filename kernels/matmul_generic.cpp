@@ -164,20 +164,21 @@ void encode_q8_0(const float* x, int64_t n, void* out) {
   }
 }
 
-void q8_quantize_blocks_generic(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out) {
-  constexpr int64_t CH = 64;  // blocks per pass through a stack buffer
-  int8_t q[CH * kQ8Block];
-  float d[CH];
-  for (int64_t m = 0; m < M; m++)
-    for (int64_t b0 = 0; b0 < nbk; b0 += CH) {
-      const int64_t nb = std::min(CH, nbk - b0);
-      const Q8Act a{q, d, nb * kQ8Block};
-      q8_quantize_rows_generic(x + m * ldx + b0 * kQ8Block, 1, 0, nb * kQ8Block, a);
-      for (int64_t b = 0; b < nb; b++) {
-        BlockQ8_0& o = out[m * nbk + b0 + b];
-        o.d = fp32_to_fp16_bits(d[b]);
-        std::memcpy(o.qs, q + b * kQ8Block, kQ8Block);
+void q8_quantize_planes_generic(const float* x, int64_t plane, int64_t n_pix, int nbc, bool relu,
+                                BlockQ8_0* out) {
+  float v[kQ8Block], d;
+  int8_t q[kQ8Block];
+  const Q8Act a{q, &d, kQ8Block};
+  for (int64_t p = 0; p < n_pix; p++)
+    for (int b = 0; b < nbc; b++) {
+      for (int c = 0; c < kQ8Block; c++) {
+        const float xc = x[(int64_t(b) * kQ8Block + c) * plane + p];
+        v[c] = relu ? (xc > 0.0f ? xc : 0.0f) : xc;
       }
+      q8_quantize_rows_generic(v, 1, 0, kQ8Block, a);
+      BlockQ8_0& o = out[p * nbc + b];
+      o.d = fp32_to_fp16_bits(d);
+      std::memcpy(o.qs, q, kQ8Block);
     }
 }
 

@@ -217,27 +217,62 @@ struct Q8Gemm {
         ep == Epilogue::residual, y, ldy);
   }
 
-  // The pieces the convolution uses (IsaTable::q8_quantize_blocks, q8_act_from_blocks,
-  // q8_gemm). quantize_blocks (one thread): rows of floats to Q8_0 blocks, with this policy's
-  // quantizer (so the same q and scale as an activation row; the scale then stored as fp16).
-  static void quantize_blocks(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out) {
-    constexpr int CH = 64;
-    alignas(64) int8_t q[CH * kQ8Block];
-    alignas(64) float d[CH];
-    for (int64_t m = 0; m < M; m++) {
-      for (int64_t b0 = 0; b0 < nbk; b0 += CH) {
-        const int nb = int(std::min<int64_t>(CH, nbk - b0));
-        quantize_row(x + m * ldx + b0 * kQ8Block, nb, q, d);
-        BlockQ8_0* o = out + m * nbk + b0;
-        for (int b = 0; b < nb; b++) {
-          o[b].d = fp32_to_fp16_bits(d[b]);
+  // The pieces the convolution uses (IsaTable::q8_quantize_planes, q8_act_from_blocks,
+  // q8_gemm). quantize_planes (one thread): pixels 0 .. n_pix of nbc * 32 channel planes
+  // (channel c of pixel p at x[c * plane + p]), ReLU first if asked, to a row of nbc Q8_0 blocks
+  // per pixel (out[p * nbc + b]), with this policy's quantizer (the same q and scale as an
+  // activation row; the scale then stored as fp16). A block's max |x| is a vertical max over
+  // its 32 channel rows, read once each, G pixels (whole cache lines) at a time, into a local
+  // copy that is transposed there: the planes' stride is often a multiple of 4 KiB, and
+  // reading them twice, or a line in two halves, misses the cache each time.
+  static void quantize_planes(const float* x, int64_t plane, int64_t n_pix, int nbc, bool relu,
+                              BlockQ8_0* out) {
+    using V = typename B::V;
+    constexpr int W = B::W, G = 128, NV = G / W;
+    static_assert(G % W == 0 && G % B::TT == 0 && kQ8Block % B::TT == 0, "whole vectors and tiles");
+    alignas(64) float xs[kQ8Block][G];  // [channel][pixel]
+    alignas(64) float xt[G][kQ8Block];  // [pixel][channel]
+    alignas(64) float d[G], inv[G];
+    alignas(64) int8_t q[G * kQ8Block];
+    const V zero(0.0f);
+    for (int64_t p0 = 0; p0 < n_pix; p0 += G) {
+      const int np = int(std::min<int64_t>(G, n_pix - p0));
+      for (int b = 0; b < nbc; b++) {
+        const float* xb = x + int64_t(b) * kQ8Block * plane + p0;
+        V m[NV];
+        for (int v = 0; v < NV; v++) m[v] = zero;
+        for (int c = 0; c < kQ8Block; c++) {
+          const float* xc = xb + int64_t(c) * plane;
+          if (np < G) {  // last group: the pixels there are, then zeros
+            for (int i = 0; i < G; i++) xs[c][i] = i < np ? xc[i] : 0.0f;
+            xc = xs[c];
+          }
+          for (int v = 0; v < NV; v++) {
+            V t = V::load_unaligned(xc + v * W);
+            if (relu) t = xsimd::select(t > zero, t, zero);
+            t.store_aligned(&xs[c][v * W]);
+            m[v] = xsimd::max(m[v], xsimd::abs(t));
+          }
+        }
+        for (int v = 0; v < NV; v++) m[v].store_aligned(d + v * W);
+        for (int i = 0; i < G; i++) {  // as quantize_row: d = max|x| / 127, 1 / d
+          d[i] /= 127.0f;
+          inv[i] = d[i] > 0.0f ? 1.0f / d[i] : 0.0f;
+        }
+        for (int r = 0; r < kQ8Block; r += B::TT)
+          for (int c = 0; c < G; c += B::TT) B::Traits::transpose_f32(&xs[r][c], G, &xt[c][r], kQ8Block);
+        P::quantize_blocks(&xt[0][0], np, inv, q);
+        for (int i = 0; i < np; i++) {
+          BlockQ8_0& o = out[(p0 + i) * nbc + b];
+          o.d = fp32_to_fp16_bits(d[i]);
           for (int j = 0; j < kQ8Block; j++)
-            o[b].qs[j] = int8_t(P::OFFSET ? q[b * kQ8Block + j] ^ 0x80 : q[b * kQ8Block + j]);
+            o.qs[j] = int8_t(P::OFFSET ? q[i * kQ8Block + j] ^ 0x80 : q[i * kQ8Block + j]);
         }
       }
     }
   }
-  // Q8_0 rows as quantized activations (one thread), in this policy's representation.
+  // act_from_blocks (one thread): Q8_0 rows as quantized activations, in this policy's
+  // representation.
   static void act_from_blocks(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a) {
     for (int64_t m = 0; m < M; m++)
       for (int64_t b = 0; b < nbk; b++) {

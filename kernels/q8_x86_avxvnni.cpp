@@ -32,8 +32,9 @@ void q8_linear_avxvnni(const float* x, int64_t M, int64_t ldx, const Matrix& W, 
   Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
 }
 
-void q8_quantize_blocks_avxvnni(const float* x, int64_t M, int64_t ldx, int64_t nbk, BlockQ8_0* out) {
-  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::quantize_blocks(x, M, ldx, nbk, out);
+void q8_quantize_planes_avxvnni(const float* x, int64_t plane, int64_t n_pix, int nbc, bool relu,
+                                BlockQ8_0* out) {
+  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::quantize_planes(x, plane, n_pix, nbc, relu, out);
 }
 
 void q8_act_from_blocks_avxvnni(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a) {

@@ -66,6 +66,7 @@ inline void peak_keep(T& v) {
 
 template <class Tr>
 struct Body {
+  using Traits = Tr;
   using A = typename Tr::arch;
   using V = xsimd::batch<float, A>;
   static constexpr int W = int(V::size);

@@ -303,6 +303,61 @@ TEST_CASE("linear: Q8_0 int8 path quantizes the activations exactly as the scala
   });
 }
 
+TEST_CASE("conv2d: the int8 path's input quantizer (channel planes to pixel blocks) is the activations' rule bit for bit, every variant") {
+  // Each pixel's blocks of 32 channels quantized as q8_quantize_rows_generic quantizes a row
+  // (ReLU first when asked), the scale stored as fp16. 300 pixels: groups of whole cache lines
+  // and a partial one; plane strides with and without a 4 KiB multiple.
+  const int nbc = 3, C = nbc * 32;
+  const int64_t n_pix = 300;
+  std::mt19937 rng(9);
+  std::normal_distribution<float> nd(0.0f, 1.0f);
+  for (const int64_t plane : {int64_t(337), int64_t(1024)}) {
+    std::vector<float> x(size_t(C) * plane, std::nanf(""));  // past n_pix: never read
+    for (int64_t p = 0; p < n_pix; p++)
+      for (int b = 0; b < nbc; b++) {
+        const int kind = int((p + b) % 7);
+        for (int j = 0; j < 32; j++) {
+          float v;
+          switch (kind) {
+            case 0: v = 0.0f; break;                                   // all zero: d = 0
+            case 1: v = j == 3 ? 127.0f : float(j % 9) - 4.5f; break;  // x / d = k + 0.5
+            case 2: v = j % 2 ? -0.0f : (j == 0 ? -1e-30f : 0.0f); break;
+            case 3: v = nd(rng) * 1e3f; break;
+            case 4: v = nd(rng) * 1e-3f; break;
+            case 5: v = -std::fabs(nd(rng)); break;                   // all negative: 0 after ReLU
+            default: v = j == 7 ? 1e6f : nd(rng); break;
+          }
+          x[size_t(b * 32 + j) * plane + p] = v;
+        }
+      }
+    for (const bool relu : {false, true}) {
+      CAPTURE(plane); CAPTURE(relu);
+      std::vector<k::BlockQ8_0> want(size_t(n_pix) * nbc);
+      for (int64_t p = 0; p < n_pix; p++)
+        for (int b = 0; b < nbc; b++) {
+          float v[32], d;
+          int8_t q[32];
+          for (int j = 0; j < 32; j++) {
+            const float xv = x[size_t(b * 32 + j) * plane + p];
+            v[j] = relu && !(xv > 0.0f) ? 0.0f : xv;
+          }
+          k::q8_quantize_rows_generic(v, 1, 0, 32, k::Q8Act{q, &d, 32});
+          want[size_t(p) * nbc + b].d = k::fp32_to_fp16_bits(d);
+          std::memcpy(want[size_t(p) * nbc + b].qs, q, 32);
+        }
+      for_each_isa([&] {
+        std::vector<k::BlockQ8_0> got(want.size());
+        k::active_isa().q8_quantize_planes(x.data(), plane, n_pix, nbc, relu, got.data());
+        for (size_t i = 0; i < want.size(); i++) {
+          CAPTURE(i);
+          REQUIRE(got[i].d == want[i].d);
+          REQUIRE(std::memcmp(got[i].qs, want[i].qs, 32) == 0);
+        }
+      });
+    }
+  }
+}
+
 TEST_CASE("linear: Q8_0 int8 path gives the same bits on any thread count, every variant") {
   // Every output comes from one tile whatever the split of columns and rows over threads.
   struct S { int M, K, N; };

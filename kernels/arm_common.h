@@ -58,6 +58,7 @@ struct TraitsNeon {
                           neon_load4_f16(s + 3 * lds), d, ldd);
   }
   static xsimd::batch<float, arch> load_f16(const uint16_t* p) { return neon_load4_f16(p); }
+  static constexpr bool LANE_PERMUTE = false;  // no permute(): the upsampling's columns scalar
   static float hmax(xsimd::batch<float, arch> v) {
     const float32x4_t x = v;
     float32x2_t m = vpmax_f32(vget_low_f32(x), vget_high_f32(x));

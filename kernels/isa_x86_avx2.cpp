@@ -33,6 +33,11 @@ struct TraitsAvx2 {
   static void transpose_f16(const uint16_t* s, int64_t lds, float* d, int64_t ldd) { x86::transpose8_f16(s, lds, d, ldd); }
   static xsimd::batch<float, arch> load_f16(const uint16_t* p) { return x86::load8_f16(p); }
   static float hmax(xsimd::batch<float, arch> v) { return x86::hmax8(v); }
+  // lane i of the result = t[idx[i]] (idx: 8 aligned int32 in 0..7)
+  static constexpr bool LANE_PERMUTE = true;
+  static xsimd::batch<float, arch> permute(xsimd::batch<float, arch> t, const int32_t* idx) {
+    return _mm256_permutevar8x32_ps(t, _mm256_load_si256(reinterpret_cast<const __m256i*>(idx)));
+  }
   static xsimd::batch<float, arch> fp16_round(xsimd::batch<float, arch> v) {
     return _mm256_cvtph_ps(_mm256_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
   }

@@ -24,6 +24,11 @@ struct TraitsAvx512 {
     return _mm512_cvtph_ps(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p)));
   }
   static float hmax(xsimd::batch<float, arch> v) { return _mm512_reduce_max_ps(v); }
+  // lane i of the result = t[idx[i]] (idx: 16 aligned int32 in 0..15)
+  static constexpr bool LANE_PERMUTE = true;
+  static xsimd::batch<float, arch> permute(xsimd::batch<float, arch> t, const int32_t* idx) {
+    return _mm512_permutexvar_ps(_mm512_load_si512(idx), t);
+  }
   static xsimd::batch<float, arch> fp16_round(xsimd::batch<float, arch> v) {
     return _mm512_cvtph_ps(_mm512_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
   }

@@ -528,12 +528,22 @@ struct Body {
     {
       int32_t x0[8192];  // per output column: left input column and its weight
       float lx[8192];
+      float lx0[8192];
       for (int ox = 0; ox < Wo; ox++) {
         const float fx = sx * float(ox);
         x0[ox] = std::min(int(fx), w - 1);
         lx[ox] = fx - float(x0[ox]);
+        lx0[ox] = 1.0f - lx[ox];
       }
-      alignas(64) float row[4096 + 16];  // the vertically blended input row
+      // Vector columns (traits with a lane permute): W outputs read at most W / 2 + 2
+      // consecutive inputs (the step is below 1/2), so one load at the chunk's first left
+      // column and one at the next hold both neighbours of every output; chunk j's lane
+      // indices are perm[j * W ..].
+      const int nchunk = Tr::LANE_PERMUTE ? Wo / W : 0;
+      alignas(64) int32_t perm[8192];
+      for (int j = 0; j < nchunk; j++)
+        for (int i = 0; i < W; i++) perm[j * W + i] = x0[j * W + i] - x0[j * W];
+      alignas(64) float row[4096 + 16] = {};  // the vertically blended input row
       int64_t lo, hi;
       split_range(int64_t(C) * rows, team_id(), team_size(), 1, &lo, &hi);
       for (int64_t item = lo; item < hi; item++) {  // one output row of one channel
@@ -549,10 +559,18 @@ struct Body {
         for (; x < w; x++) row[x] = upper[x] * ly0 + lower[x] * ly1;
         row[w] = row[w - 1];
         float* o = a.out + int64_t(c) * out_plane + int64_t(oy - r0) * Wo;
-        int ox = 0;  // (a gather version measured slower than this scalar loop on Zen 5)
+        int ox = 0;
+        if constexpr (Tr::LANE_PERMUTE) {  // (a gather measured slower than scalar on Zen 5)
+          for (int j = 0; j < nchunk; j++, ox += W) {
+            const float* rr = row + x0[ox];
+            const V left = Tr::permute(V::load_unaligned(rr), perm + ox);
+            const V right = Tr::permute(V::load_unaligned(rr + 1), perm + ox);
+            (V::load_unaligned(lx0 + ox) * left + V::load_unaligned(lx + ox) * right).store_unaligned(o + ox);
+          }
+        }
         for (; ox < Wo; ox++) {
           const float* rr = row + x0[ox];
-          o[ox] = (1.0f - lx[ox]) * rr[0] + lx[ox] * rr[1];
+          o[ox] = lx0[ox] * rr[0] + lx[ox] * rr[1];
         }
       }
     }

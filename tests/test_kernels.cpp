@@ -902,7 +902,7 @@ TEST_CASE("conv_transpose (kernel == stride) and bilinear x2 with align_corners,
       CHECK(nmse(out.data(), ref.data(), out.size()) < 1e-10);
     }
     for (int h : {1, 2, 3}) {
-      for (int w : {1, 4, 5}) {
+      for (int w : {1, 4, 5, 17, 40, 129}) {  // 17..129: whole vectors of output columns and a tail
         CAPTURE(h); CAPTURE(w);
         const int C = 2;
         const auto in = randn(size_t(C) * h * w, 64);

@@ -265,7 +265,7 @@ void bench_conv(const char* only) {
       {256, 256, 3, 96, 128, true, "refinenet 1/4"}, {256, 256, 3, 192, 256, true, "refinenet 1/2"},
       {256, 128, 3, 192, 256, false, "head.0"},       {128, 128, 3, 384, 512, false, "head.2"},
       {1024, 256, 3, 24, 32, false, "layer_rn 1/16"}, {1024, 256, 1, 24, 32, false, "1x1 project"},
-      {256, 256, 1, 96, 128, false, "1x1 out_conv"},
+      {256, 256, 1, 96, 128, false, "1x1 out_conv"},   {128, 4, 1, 384, 512, false, "head.4 (4 out)"},
   };
   for (const Cv& c : shapes) {
     const auto in = randn(size_t(c.cin) * c.h * c.w, 5), w = randn(size_t(c.cout) * c.cin * c.k * c.k, 6, 0.05f);

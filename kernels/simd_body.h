@@ -388,8 +388,68 @@ struct Body {
 
   // ---- conv2d as a GEMM: C[Cout, pixels] = Wt[Cout, Cin*k*k] * im2col --------------------
 
+  // 1x1 convolution with fewer output channels than a GEMM row tile (the DPT heads' last
+  // layer has 4): each output vector accumulates straight from the input planes, NV vectors
+  // of pixels at a time, every input value read once, where the GEMM would copy every panel
+  // of pixels to use it in one short tile. The same fused multiply-adds in the same order as
+  // the GEMM, so the same bits.
+  template <int NV>
+  static void conv1x1_few_out_pixels(const Conv2dArgs& a, const Epi& e, const float* in,
+                                     int64_t in_plane, int64_t out_plane, int64_t p) {
+    const float* w = static_cast<const float*>(a.weight.data);
+    V acc[MR][NV];
+    for (int co = 0; co < a.c_out; co++)
+      for (int v = 0; v < NV; v++) acc[co][v] = V(0.0f);
+    for (int ci = 0; ci < a.c_in; ci++) {
+      V x[NV];
+      // The row's pixels two chunks on: the chunk reads c_in rows a plane apart, more streams
+      // than the hardware prefetchers follow (bench_kernels head.4: twice as fast with this).
+      for (int j = 0; j < NV * W; j += 64 / int(sizeof(float))) __builtin_prefetch(in + ci * in_plane + p + 2 * NV * W + j);
+      for (int v = 0; v < NV; v++) {
+        x[v] = V::load_unaligned(in + ci * in_plane + p + v * W);
+        if (a.relu_input) x[v] = xsimd::max(x[v], V(0.0f));
+      }
+      for (int co = 0; co < a.c_out; co++) {
+        const V wv(w[co * a.c_in + ci]);
+        for (int v = 0; v < NV; v++) acc[co][v] = vfma(wv, x[v], acc[co][v]);
+      }
+    }
+    for (int co = 0; co < a.c_out; co++)
+      for (int v = 0; v < NV; v++)
+        epi_vector(acc[co][v], e, co, p + v * W).store_unaligned(a.out + co * out_plane + p + v * W);
+  }
+  static void conv1x1_few_out(const Conv2dArgs& a) {
+    constexpr int NV = W >= 8 ? 4 : 2, P = NV * W;
+    const int64_t HWo = int64_t(a.h_out) * a.w_out;
+    const int64_t in_plane = a.in_plane ? a.in_plane : int64_t(a.h_in) * a.w_in;
+    const int64_t out_plane = a.out_plane ? a.out_plane : HWo;
+    // Output row y reads band row y + out_row0 - in_row0 (k = 1, stride 1, no padding).
+    const float* in = a.in + int64_t(a.out_row0 - a.in_row0) * a.w_in;
+    const float* w = static_cast<const float*>(a.weight.data);
+    const Epi e = Epi::of_conv(a);
+#pragma omp parallel num_threads(threads_for(double(a.c_out) * HWo * a.c_in))
+    {
+      int64_t lo, hi;
+      split_range(HWo, team_id(), team_size(), P, &lo, &hi);
+      int64_t p = lo;
+      for (; p + P <= hi; p += P) conv1x1_few_out_pixels<NV>(a, e, in, in_plane, out_plane, p);
+      for (; p + W <= hi; p += W) conv1x1_few_out_pixels<1>(a, e, in, in_plane, out_plane, p);
+      for (; p < hi; p++)
+        for (int co = 0; co < a.c_out; co++) {
+          float acc = 0.0f;
+          for (int ci = 0; ci < a.c_in; ci++) {
+            const float x = in[ci * in_plane + p];
+            acc = std::fma(w[co * a.c_in + ci], a.relu_input ? std::max(x, 0.0f) : x, acc);
+          }
+          a.out[co * out_plane + p] = e.apply(acc, co, p);
+        }
+    }
+  }
+
   static void conv2d(const Conv2dArgs& a) {
     if (a.weight.type != WeightType::f32) return conv2d_generic(a);
+    if (a.k == 1 && a.stride == 1 && a.pad == 0 && a.w_in == a.w_out && a.c_out < MR)
+      return conv1x1_few_out(a);
     const int k = a.k, KK = k * k, s = a.stride;
     const int64_t HWo = int64_t(a.h_out) * a.w_out, K = int64_t(a.c_in) * KK;
     const int64_t in_plane = a.in_plane ? a.in_plane : int64_t(a.h_in) * a.w_in;

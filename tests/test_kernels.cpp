@@ -727,7 +727,9 @@ TEST_CASE("conv2d: kernel 1/3, stride 1/2, padding, fused ReLU and residual, eve
                       {3, 4, 3, 4, 3, 2},  {8, 13, 9, 70, 3, 1}, {5, 7, 4, 64, 3, 1}, {16, 19, 6, 33, 1, 1},
                       {130, 9, 3, 5, 3, 1}, {6, 8, 11, 13, 3, 2},
                       // wide rows: full panels read straight from the input (indirect path)
-                      {4, 9, 4, 130, 3, 1}, {8, 5, 3, 200, 1, 1}};
+                      {4, 9, 4, 130, 3, 1}, {8, 5, 3, 200, 1, 1},
+                      // 1x1 to fewer channels than a row tile, 500 pixels: vector chunks and tails
+                      {40, 4, 5, 100, 1, 1}};
   for_each_isa([&] {
     for (S s : shapes) {
       CAPTURE(s.cin); CAPTURE(s.cout); CAPTURE(s.h); CAPTURE(s.w); CAPTURE(s.kk); CAPTURE(s.stride);

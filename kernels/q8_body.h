@@ -189,21 +189,26 @@ struct Q8Gemm {
     return best;
   }
 
+  // The blocks' scales from their max |x|: d = amax / 127 and 1 / d (0 for an all-zero
+  // block), for n blocks at once in a loop the compiler vectorizes where it can (two divisions
+  // in a chain per block would bound the quantizer otherwise). d may be amax itself.
+  static void block_scales(const float* amax, int n, float* d, float* inv) {
+    for (int i = 0; i < n; i++) {
+      const float di = amax[i] / 127.0f;
+      d[i] = di;
+      inv[i] = di > 0.0f ? 1.0f / di : 0.0f;
+    }
+  }
+
   // One row of nbk blocks to Q8, bit-identical to q8_quantize_rows_generic. The policy finds
-  // each block's max |x| and rounds; d = amax / 127 and 1 / d are computed here for a chunk of
-  // blocks in a loop the compiler vectorizes (two divisions in a chain per block would bound
-  // the quantizer otherwise).
+  // each block's max |x| and rounds.
   static void quantize_row(const float* x, int64_t nbk, int8_t* q, float* d) {
     constexpr int CH = 64;
     alignas(64) float amax[CH], inv[CH];
     for (int64_t b0 = 0; b0 < nbk; b0 += CH) {
       const int nb = int(std::min<int64_t>(CH, nbk - b0));
       P::block_absmax(x + b0 * kQ8Block, nb, amax);
-      for (int i = 0; i < nb; i++) {
-        const float di = amax[i] / 127.0f;
-        d[b0 + i] = di;
-        inv[i] = di > 0.0f ? 1.0f / di : 0.0f;
-      }
+      block_scales(amax, nb, d + b0, inv);
       P::quantize_blocks(x + b0 * kQ8Block, nb, inv, q + b0 * kQ8Block);
     }
   }
@@ -255,10 +260,7 @@ struct Q8Gemm {
           }
         }
         for (int v = 0; v < NV; v++) m[v].store_aligned(d + v * W);
-        for (int i = 0; i < G; i++) {  // as quantize_row: d = max|x| / 127, 1 / d
-          d[i] /= 127.0f;
-          inv[i] = d[i] > 0.0f ? 1.0f / d[i] : 0.0f;
-        }
+        block_scales(d, G, d, inv);
         for (int r = 0; r < kQ8Block; r += B::TT)
           for (int c = 0; c < G; c += B::TT) B::Traits::transpose_f32(&xs[r][c], G, &xt[c][r], kQ8Block);
         P::quantize_blocks(&xt[0][0], np, inv, q);

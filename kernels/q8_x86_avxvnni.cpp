@@ -18,7 +18,6 @@ struct TraitsAvxVnni {  // only the epilogue of the body is used here
   static void transpose_f16(const uint16_t* s, int64_t lds, float* d, int64_t ldd) { x86::transpose8_f16(s, lds, d, ldd); }
   static xsimd::batch<float, arch> load_f16(const uint16_t* p) { return x86::load8_f16(p); }
   static float hmax(xsimd::batch<float, arch> v) { return x86::hmax8(v); }
-  static constexpr bool LANE_PERMUTE = false;  // the body's upsampling is not used here
   static xsimd::batch<float, arch> fp16_round(xsimd::batch<float, arch> v) {
     return _mm256_cvtph_ps(_mm256_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
   }

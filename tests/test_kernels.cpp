@@ -761,6 +761,36 @@ TEST_CASE("conv2d: kernel 1/3, stride 1/2, padding, fused ReLU and residual, eve
   });
 }
 
+TEST_CASE("conv2d: a 1x1 to fewer channels than a row tile gives the GEMM path's bits, every variant") {
+  // 4 output channels take the direct path; the same 4 weight rows among 8 channels take the
+  // GEMM: the same fused multiply-adds in the same order, so the same values bit for bit.
+  const int cin = 37, h = 5, w = 29, hw = h * w;
+  const auto in = randn(size_t(cin) * hw, 81);
+  const auto wt = randn(size_t(8) * cin, 82);
+  const auto b = randn(8, 83);
+  const auto res = randn(size_t(8) * hw, 84);
+  for_each_isa([&] {
+    for (int variant = 0; variant < 2; variant++) {
+      CAPTURE(variant);
+      std::vector<float> few(size_t(4) * hw), all(size_t(8) * hw);
+      k::Conv2dArgs a;
+      a.in = in.data(); a.c_in = cin; a.h_in = h; a.w_in = w;
+      a.bias = b.data();
+      a.h_out = h; a.w_out = w;
+      a.relu_input = a.relu_output = variant == 1;
+      a.residual = variant == 1 ? res.data() : nullptr;
+      k::Conv2dArgs a8 = a;
+      a.weight = k::Matrix{k::WeightType::f32, wt.data(), 4, cin};
+      a.c_out = 4; a.out = few.data();
+      a8.weight = k::Matrix{k::WeightType::f32, wt.data(), 8, cin};
+      a8.c_out = 8; a8.out = all.data();
+      k::conv2d(a);
+      k::conv2d(a8);
+      CHECK(same_bits(few, std::vector<float>(all.begin(), all.begin() + 4 * hw)));
+    }
+  });
+}
+
 TEST_CASE("conv2d: Q8_0 weights with more taps than the int8 path reads per row take the reference") {
   // 9x9 = 81 taps > kQ8MaxSegs runs per row: no scratch asked, the float path gives the result.
   const int cin = 32, cout = 3, h = 5, w = 6, kk = 9, pad = 4;

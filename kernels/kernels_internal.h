@@ -2,6 +2,7 @@
 #pragma once
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 
@@ -96,6 +97,19 @@ inline int team_size() {
   return 1;
 #endif
 }
+// Units of a parallel loop handed out in turn from a counter shared by the team (declared
+// before the parallel region): a thread on a faster core takes more of them. Cores are often
+// unequal (big and little cores; a core whose sibling or neighbour is busy with something
+// else), and an even static split leaves the fast ones waiting for the slowest. A unit's
+// arithmetic does not depend on the thread that runs it, so results do not change with the
+// assignment.
+struct WorkCounter {
+  std::atomic<int64_t> next{0};
+  MUT3R_ALWAYS_INLINE int64_t take() { return next.fetch_add(1, std::memory_order_relaxed); }
+};
+// Dynamic units pay when each thread gets several of them; below that, the static split.
+constexpr int kMinUnitsPerThread = 4;
+
 // Contiguous share `t` of `n` items split over `nt` parts, aligned to `align`.
 inline void split_range(int64_t n, int t, int nt, int64_t align, int64_t* lo, int64_t* hi) {
   const int64_t units = (n + align - 1) / align;

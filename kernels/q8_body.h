@@ -297,52 +297,64 @@ struct Q8Gemm {
     const int64_t np = (N + NR - 1) / NR;
     const int nkb = int((nbk + KCB - 1) / KCB);
     const int kcb = int((nbk + nkb - 1) / nkb);
+    WorkCounter row_groups, panels;
 #pragma omp parallel num_threads(threads_for(double(M) * N * K / 4))
     {
       const int t = team_id(), nt = team_size();
-      if (x) {
-        int64_t lo, hi;
-        split_range(M, t, nt, 1, &lo, &hi);
-        for (int64_t m = lo; m < hi; m++) quantize_row(x + m * ldx, nbk, qa.q + m * qa.Kp, qa.d + m * nbk);
+      if (x) {  // rows in groups of 8 from the shared counter
+        for (int64_t g = row_groups.take(); g * 8 < M; g = row_groups.take())
+          for (int64_t m = g * 8; m < std::min(M, g * 8 + 8); m++)
+            quantize_row(x + m * ldx, nbk, qa.q + m * qa.Kp, qa.d + m * nbk);
 #pragma omp barrier
-      }
-      // Threads split the columns in whole vectors (balanced even when N is not a multiple of
-      // the panel width), or the rows as well when there are fewer panels than threads.
-      const int tn = int(std::min<int64_t>(nt, np));
-      const int tm = std::max(1, nt / tn);
-      int64_t n_lo = 0, n_hi = 0, m_lo = 0, m_hi = 0;
-      if (t < tn * tm) {
-        split_range(N, t % tn, tn, L, &n_lo, &n_hi);
-        split_range(M, t / tn, tm, MR, &m_lo, &m_hi);
       }
       alignas(64) int32_t bq[KCB * 8 * NR];
       alignas(64) float bd[KCB * NR];
       alignas(64) int32_t bs[KCB * NR];
       alignas(64) float tmp[MR * NR];
-      for (int kb = 0; kb < nkb; kb++) {
-        const int64_t b0 = int64_t(kb) * kcb;
-        const int nb = int(std::min<int64_t>(kcb, nbk - b0));
-        const bool load = kb > 0 || load_c, last = kb == nkb - 1;
+      // Columns n_lo..n_hi (panels of NR) times rows m_lo..m_hi, every K block of each panel in
+      // turn (the order in which each C value sums its blocks is the same whoever runs it).
+      auto tiles = [&](int64_t n_lo, int64_t n_hi, int64_t m_lo, int64_t m_hi) {
         for (int64_t n0 = n_lo; n0 < n_hi; n0 += NR) {
           const int nc = int(std::min<int64_t>(NR, n_hi - n0));
           const int nv = (nc + L - 1) / L;
-          pack(w, n0, nc, b0, nb, bq, bd, bs);
-          for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR) {
-            const int rows = int(std::min<int64_t>(MR, m_hi - m0));
-            const int8_t* aq = qa.q + m0 * qa.Kp + b0 * kQ8Block;
-            const float* ad = qa.d + m0 * nbk + b0;
-            float* ct = y + m0 * ldy + n0;
-            if (nc == nv * L) {
-              ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, ct, ldy, load,
-                                    last ? &e : nullptr, m0, n0);
-            } else {  // the last columns of N, not a whole vector
-              if (load)
-                for (int r = 0; r < rows; r++) std::memcpy(tmp + r * NR, ct + r * ldy, sizeof(float) * nc);
-              ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, tmp, NR, load, nullptr, 0, 0);
-              for (int r = 0; r < rows; r++) std::memcpy(ct + r * ldy, tmp + r * NR, sizeof(float) * nc);
-              if (last) B::epilogue(ct, ldy, rows, nc, e, m0, n0);
+          for (int kb = 0; kb < nkb; kb++) {
+            const int64_t b0 = int64_t(kb) * kcb;
+            const int nb = int(std::min<int64_t>(kcb, nbk - b0));
+            const bool load = kb > 0 || load_c, last = kb == nkb - 1;
+            pack(w, n0, nc, b0, nb, bq, bd, bs);
+            for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR) {
+              const int rows = int(std::min<int64_t>(MR, m_hi - m0));
+              const int8_t* aq = qa.q + m0 * qa.Kp + b0 * kQ8Block;
+              const float* ad = qa.d + m0 * nbk + b0;
+              float* ct = y + m0 * ldy + n0;
+              if (nc == nv * L) {
+                ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, ct, ldy, load,
+                                      last ? &e : nullptr, m0, n0);
+              } else {  // the last columns of N, not a whole vector
+                if (load)
+                  for (int r = 0; r < rows; r++) std::memcpy(tmp + r * NR, ct + r * ldy, sizeof(float) * nc);
+                ukernel_upto<MR, NRV>(rows, nv, nb, aq, qa.Kp, ad, nbk, bq, bd, bs, tmp, NR, load, nullptr, 0, 0);
+                for (int r = 0; r < rows; r++) std::memcpy(ct + r * ldy, tmp + r * NR, sizeof(float) * nc);
+                if (last) B::epilogue(ct, ldy, rows, nc, e, m0, n0);
+              }
             }
           }
+        }
+      };
+      if (np >= int64_t(kMinUnitsPerThread) * nt) {  // panels from the shared counter
+        for (int64_t p = panels.take(); p < np; p = panels.take())
+          tiles(p * NR, std::min(N, p * NR + NR), 0, M);
+      } else {
+        // Few panels: a static split of the columns in whole vectors (balanced even when N is
+        // not a multiple of the panel width), and of the rows too if there are fewer panels
+        // than threads.
+        const int tn = int(std::min<int64_t>(nt, np));
+        const int tm = std::max(1, nt / tn);
+        if (t < tn * tm) {
+          int64_t n_lo, n_hi, m_lo, m_hi;
+          split_range(N, t % tn, tn, L, &n_lo, &n_hi);
+          split_range(M, t / tn, tm, MR, &m_lo, &m_hi);
+          tiles(n_lo, n_hi, m_lo, m_hi);
         }
       }
     }

@@ -226,15 +226,23 @@ struct Body {
     const int64_t np = (N + NR - 1) / NR;
     const int nkb = int(std::max<int64_t>(1, (K + kc_cap - 1) / kc_cap));
     const int kcb = int(std::min<int64_t>(kc_cap, ((K + nkb - 1) / nkb + 7) / 8 * 8));
+    constexpr int kMaxCountedKBlocks = 8;
+    WorkCounter next_panel[kMaxCountedKBlocks];  // one per K block (kb_outer), or [0]
 #pragma omp parallel num_threads(threads_for(double(M) * N * K))
     {
       const int t = team_id(), nt = team_size();
-      // Threads split the columns in whole vectors (so that e.g. N = 192, three 64-wide panels,
-      // is halved on two threads), and the rows as well if there are fewer panels than threads.
+      // Enough panels: each thread takes the next from a shared counter (all rows). Else
+      // threads split the columns in whole vectors (so that e.g. N = 192, three 64-wide
+      // panels, is halved on two threads), and the rows as well if there are fewer panels
+      // than threads.
+      const bool counted = np >= int64_t(kMinUnitsPerThread) * nt &&
+                           (order == Order::panel_outer || nkb <= kMaxCountedKBlocks);
       const int tn = int(std::min<int64_t>(nt, np));
       const int tm = std::max(1, nt / tn);
       int64_t n_lo = 0, n_hi = 0, m_lo = 0, m_hi = 0;
-      if (t < tn * tm) {
+      if (counted) {
+        m_hi = M;
+      } else if (t < tn * tm) {
         split_range(N, t % tn, tn, W, &n_lo, &n_hi);
         split_range(M, t / tn, tm, MR, &m_lo, &m_hi);
       }
@@ -262,7 +270,22 @@ struct Body {
           }
         }
       };
-      if (order == Order::kb_outer) {
+      if (counted && order == Order::kb_outer) {
+        for (int kb = 0; kb < nkb; kb++) {
+          if (kb > 0) {
+#pragma omp barrier
+          }  // every panel's previous K block is done
+          for (int64_t p = next_panel[kb].take(); p < np; p = next_panel[kb].take()) {
+            n_hi = std::min(N, p * NR + NR);
+            step(kb, p * NR);
+          }
+        }
+      } else if (counted) {
+        for (int64_t p = next_panel[0].take(); p < np; p = next_panel[0].take()) {
+          n_hi = std::min(N, p * NR + NR);
+          for (int kb = 0; kb < nkb; kb++) step(kb, p * NR);
+        }
+      } else if (order == Order::kb_outer) {
         for (int kb = 0; kb < nkb; kb++)
           for (int64_t n0 = n_lo; n0 < n_hi; n0 += NR) step(kb, n0);
       } else {
@@ -526,13 +549,12 @@ struct Body {
     if (c_in > KC || c_in <= 0 || HW <= 0)
       return conv_transpose_k_eq_s_generic(in, c_in, h, w, weight, bias, c_out, k, out);
     const int64_t np = (HW + NR - 1) / NR;
+    WorkCounter next_panel;
 #pragma omp parallel num_threads(threads_for(double(Mrows) * HW * c_in))
     {
-      int64_t p_lo, p_hi;
-      split_range(np, team_id(), team_size(), 1, &p_lo, &p_hi);
       alignas(64) float bp[KC * NR];
       alignas(64) float tmp[MR * NR];
-      for (int64_t p = p_lo; p < p_hi; p++) {
+      for (int64_t p = next_panel.take(); p < np; p = next_panel.take()) {
         const int64_t n0 = p * NR;
         const int nc = int(std::min<int64_t>(NR, HW - n0));
         for (int ci = 0; ci < c_in; ci++) {
@@ -584,6 +606,7 @@ struct Body {
     const int64_t out_plane = a.out_plane ? a.out_plane : int64_t(rows) * Wo;
     const float sy = Ho > 1 ? float(h - 1) / float(Ho - 1) : 0.0f;
     const float sx = Wo > 1 ? float(w - 1) / float(Wo - 1) : 0.0f;
+    WorkCounter next_rows;
 #pragma omp parallel num_threads(threads_for(double(C) * rows * Wo * 4))
     {
       int32_t x0[8192];  // per output column: left input column and its weight
@@ -604,9 +627,13 @@ struct Body {
       for (int j = 0; j < nchunk; j++)
         for (int i = 0; i < W; i++) perm[j * W + i] = x0[j * W + i] - x0[j * W];
       alignas(64) float row[4096 + 16] = {};  // the vertically blended input row
-      int64_t lo, hi;
-      split_range(int64_t(C) * rows, team_id(), team_size(), 1, &lo, &hi);
-      for (int64_t item = lo; item < hi; item++) {  // one output row of one channel
+      const int64_t n_items = int64_t(C) * rows;
+      for (int64_t item = 0, end = 0;; item++) {  // one output row of one channel
+        if (item == end) {  // the next 8 rows from the shared counter
+          item = next_rows.take() * 8;
+          if (item >= n_items) break;
+          end = std::min(n_items, item + 8);
+        }
         const int c = int(item / rows), oy = r0 + int(item % rows);
         const float fy = sy * float(oy);
         const int y0 = std::min(int(fy), h - 1), y1 = std::min(y0 + 1, h - 1);
@@ -718,6 +745,11 @@ struct Body {
     };
     const int used = std::min(T, threads_for(double(a.n_q) * nk * hd * a.n_heads * 2));
     int team = 1;  // the team OpenMP actually gave (may be smaller than asked)
+    // Without the probe, work goes out in runs of run_len query blocks of one head, about
+    // 16 runs per thread in all.
+    const int runs = std::min(nqb, std::max(1, (16 * used + a.n_heads - 1) / a.n_heads));
+    const int run_len = (nqb + runs - 1) / runs;
+    WorkCounter next_run;
 #pragma omp parallel num_threads(used)
     {
       const int t = team_id(), nt = team_size();
@@ -736,12 +768,9 @@ struct Body {
         gpad[kk] = kk < nk && a.pair_g ? a.pair_g[kk] : 0.0f;
         ps[kk] = 0.0f;
       }
-      int64_t lo, hi;
-      split_range(int64_t(a.n_heads) * nqb, t, nt, 1, &lo, &hi);
       int cur = -1;
       const V vscale(a.scale), veps(a.pair_eps), vbeta(a.pair_beta), one(1.0f);
-      for (int64_t item = lo; item < hi; item++) {  // (head, block of BQ queries)
-        const int h = int(item / nqb), qb = int(item % nqb);
+      auto query_block = [&](int h, int qb) {
         if (h != cur) {  // K^T of this head, key blocks [hd][BK], padded keys zero
           for (int kbk = 0; kbk < nkb; kbk++) {
             float* dst = kt + size_t(kbk) * hd * BK;
@@ -818,6 +847,16 @@ struct Body {
                 vfma(V::load_aligned(li + kk), f, V::load_aligned(ps + kk)).store_aligned(ps + kk);
             }
           }
+        }
+      };
+      if (probe) {  // a static split: each thread's sums of probabilities cover fixed items
+        int64_t lo, hi;
+        split_range(int64_t(a.n_heads) * nqb, t, nt, 1, &lo, &hi);
+        for (int64_t item = lo; item < hi; item++) query_block(int(item / nqb), int(item % nqb));
+      } else {  // runs of query blocks of one head (one K^T each) from the shared counter
+        for (int64_t u = next_run.take(); u < int64_t(a.n_heads) * runs; u = next_run.take()) {
+          const int h = int(u / runs), qb0 = int(u % runs) * run_len;
+          for (int qb = qb0; qb < std::min(nqb, qb0 + run_len); qb++) query_block(h, qb);
         }
       }
     }

@@ -157,6 +157,8 @@ TEST_CASE("linear: f32 weights, all epilogues, edge shapes, every variant") {
   // K above every K block (so partial sums carry over blocks), N over several panels.
   shapes.push_back({19, 1300, 70});
   shapes.push_back({64, 200, 129});
+  // Enough panels for the shared counter (at least 4 a thread, K blocks in turn).
+  shapes.push_back({20, 1200, 520});
   for_each_isa([&] {
     for (const S& s : shapes) {
       CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);

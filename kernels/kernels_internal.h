@@ -110,6 +110,53 @@ struct WorkCounter {
 // Dynamic units pay when each thread gets several of them; below that, the static split.
 constexpr int kMinUnitsPerThread = 4;
 
+// Items 0..n-1 in contiguous ranges, one per thread (the static split); a thread takes runs
+// of up to `batch` items from the front of its own range, and when that is empty from the back
+// of the fullest other one if at least min_steal items are left there. For loops whose
+// consecutive items share set-up (attention: one K^T per head): an owner's items stay
+// consecutive, and a thief pays the set-up of what it takes. Batches keep the atomic (a full
+// fence on x86) rare. Each thread calls start() before a barrier, then take() until it returns
+// false. For teams of at most kMax threads.
+struct StealRanges {
+  static constexpr int kMax = 64;
+  struct alignas(64) Range {  // one cache line each: owners do not disturb one another
+    std::atomic<uint64_t> v;  // front << 32 | back, items below 2^32
+  };
+  Range r[kMax];
+  void start(int t, int nt, int64_t n) {
+    const uint64_t u0 = uint64_t(n * t / nt), u1 = uint64_t(n * (t + 1) / nt);
+    r[t].v.store(u0 << 32 | u1, std::memory_order_relaxed);
+  }
+  bool take(int t, int nt, int64_t batch, int64_t min_steal, int64_t* lo, int64_t* hi) {
+    uint64_t v = r[t].v.load(std::memory_order_relaxed);
+    for (;;) {  // own front
+      const uint64_t f = v >> 32, b = v & 0xffffffffu;
+      if (f >= b) break;
+      const uint64_t k = std::min<uint64_t>(uint64_t(batch), b - f);
+      if (r[t].v.compare_exchange_weak(v, v + (k << 32), std::memory_order_relaxed)) {
+        *lo = int64_t(f);
+        *hi = int64_t(f + k);
+        return true;
+      }
+    }
+    for (;;) {  // the back of the fullest other range
+      int best = -1;
+      uint64_t most = 0, w = 0;
+      for (int j = 0; j < nt; j++) {
+        const uint64_t x = r[j].v.load(std::memory_order_relaxed), f = x >> 32, b = x & 0xffffffffu;
+        if (b > f && b - f >= uint64_t(min_steal) && b - f > most) { most = b - f; best = j; w = x; }
+      }
+      if (best < 0) return false;
+      const uint64_t k = std::min<uint64_t>(uint64_t(batch), most);
+      if (r[best].v.compare_exchange_weak(w, w - k, std::memory_order_relaxed)) {
+        *lo = int64_t(w & 0xffffffffu) - int64_t(k);
+        *hi = int64_t(w & 0xffffffffu);
+        return true;
+      }
+    }
+  }
+};
+
 // Contiguous share `t` of `n` items split over `nt` parts, aligned to `align`.
 inline void split_range(int64_t n, int t, int nt, int64_t align, int64_t* lo, int64_t* hi) {
   const int64_t units = (n + align - 1) / align;

@@ -745,11 +745,7 @@ struct Body {
     };
     const int used = std::min(T, threads_for(double(a.n_q) * nk * hd * a.n_heads * 2));
     int team = 1;  // the team OpenMP actually gave (may be smaller than asked)
-    // Without the probe, work goes out in runs of run_len query blocks of one head, about
-    // 16 runs per thread in all.
-    const int runs = std::min(nqb, std::max(1, (16 * used + a.n_heads - 1) / a.n_heads));
-    const int run_len = (nqb + runs - 1) / runs;
-    WorkCounter next_run;
+    StealRanges items;  // (head, query block) items; consecutive ones share the head's K^T
 #pragma omp parallel num_threads(used)
     {
       const int t = team_id(), nt = team_size();
@@ -770,7 +766,7 @@ struct Body {
       }
       int cur = -1;
       const V vscale(a.scale), veps(a.pair_eps), vbeta(a.pair_beta), one(1.0f);
-      auto query_block = [&](int h, int qb) {
+      auto query_block = [&](int h, int qb) __attribute__((always_inline)) {
         if (h != cur) {  // K^T of this head, key blocks [hd][BK], padded keys zero
           for (int kbk = 0; kbk < nkb; kbk++) {
             float* dst = kt + size_t(kbk) * hd * BK;
@@ -849,15 +845,18 @@ struct Body {
           }
         }
       };
-      if (probe) {  // a static split: each thread's sums of probabilities cover fixed items
+      const int64_t n_items = int64_t(a.n_heads) * nqb;
+      if (probe || nt > StealRanges::kMax) {  // static: each thread's probability sums cover fixed items
         int64_t lo, hi;
-        split_range(int64_t(a.n_heads) * nqb, t, nt, 1, &lo, &hi);
+        split_range(n_items, t, nt, 1, &lo, &hi);
         for (int64_t item = lo; item < hi; item++) query_block(int(item / nqb), int(item % nqb));
-      } else {  // runs of query blocks of one head (one K^T each) from the shared counter
-        for (int64_t u = next_run.take(); u < int64_t(a.n_heads) * runs; u = next_run.take()) {
-          const int h = int(u / runs), qb0 = int(u % runs) * run_len;
-          for (int qb = qb0; qb < std::min(nqb, qb0 + run_len); qb++) query_block(h, qb);
-        }
+      } else {  // the static ranges, the faster threads then taking from the others' ends
+        items.start(t, nt, n_items);
+#pragma omp barrier
+        // Runs of 4 query blocks; a thief transposes K for its first item of a head, worth a
+        // few query blocks, so it leaves a range with fewer than 8 to its owner.
+        for (int64_t lo, hi; items.take(t, nt, 4, 8, &lo, &hi);)
+          for (int64_t item = lo; item < hi; item++) query_block(int(item / nqb), int(item % nqb));
       }
     }
     if (probe) {  // fixed order over threads: deterministic for a fixed thread count

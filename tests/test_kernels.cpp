@@ -454,6 +454,44 @@ TEST_CASE("linear f32 / f16: the same bits on any thread count, every variant") 
   });
 }
 
+TEST_CASE("work sharing: stolen ranges hand out every item once, owners front to back, thieves from the back") {
+  // Three threads' ranges over 50 items (16, 17, 17), driven from one thread: thread 0 drains
+  // its own range in batches of 4, then steals from the back of the fullest other range while
+  // at least 8 items are left there; threads 2 and 1 then take what is left of theirs.
+  k::StealRanges sr;
+  const int nt = 3;
+  const int64_t n = 50;
+  for (int t = 0; t < nt; t++) sr.start(t, nt, n);
+  std::vector<int> seen(n, 0);
+  std::vector<std::pair<int64_t, int64_t>> runs0;
+  int64_t lo, hi;
+  while (sr.take(0, nt, 4, 8, &lo, &hi)) {
+    REQUIRE(lo < hi);
+    CHECK(hi - lo <= 4);
+    runs0.push_back({lo, hi});
+    for (int64_t i = lo; i < hi; i++) seen[size_t(i)]++;
+  }
+  // Own range: 0-4, 4-8, 8-12, 12-16. Then the backs of threads 1 (16..33) and 2 (33..50),
+  // whichever is fuller (the first on a tie), until both have fewer than 8 left.
+  REQUIRE(runs0.size() >= 4);
+  CHECK(runs0[0] == std::make_pair(int64_t(0), int64_t(4)));
+  CHECK(runs0[3] == std::make_pair(int64_t(12), int64_t(16)));
+  CHECK(runs0[4] == std::make_pair(int64_t(29), int64_t(33)));  // thread 1's back (17 = 17)
+  CHECK(runs0[5] == std::make_pair(int64_t(46), int64_t(50)));  // then thread 2's (13 < 17)
+  for (int t : {2, 1}) {
+    int64_t prev = -1;
+    int left = 0;
+    while (sr.take(t, nt, 4, 1 << 30, &lo, &hi)) {  // no stealing: only its own front
+      CHECK(lo >= prev);
+      prev = hi;
+      for (int64_t i = lo; i < hi; i++) seen[size_t(i)]++, left++;
+    }
+    CHECK(left < 8);  // the thief left fewer than min_steal
+    CHECK(left > 0);
+  }
+  for (int64_t i = 0; i < n; i++) CHECK_MESSAGE(seen[size_t(i)] == 1, "item " << i);
+}
+
 TEST_CASE("linear and attention: bitwise deterministic for a fixed thread count") {
   for_each_isa([&] {
     const int M = 37, K = 300, N = 70;

@@ -92,7 +92,7 @@ const Lin kLinear[] = {
     {768, 1024, 4096, "512 enc fc1"},  {768, 4096, 1024, "512 enc fc2"},
     {769, 768, 2304, "512 dec qkv"},   {769, 768, 768, "512 dec proj"},
     {769, 3072, 768, "512 dec fc2"},   {256, 768, 768, "memory slots"},
-    {1, 1536, 6144, "pose token"}, {768, 768, 3072, "dec fc1"}, {768, 768, 768, "dec 768"},
+    {1, 1536, 6144, "pose token"},
 };
 
 void bench_linear(const char* only) {
@@ -156,7 +156,7 @@ void bench_linear(const char* only) {
       // The engine's layers all have a bias (applied in the tile epilogue): its cost, as a ratio.
       const auto b = randn(size_t(s.N), 3);
       const double tb = best_seconds([&] {
-        k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N, k::Epilogue::gelu, scratch.data());
+        k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N, k::Epilogue::none, scratch.data());
       });
       const double go = 2.0 * s.M * s.K * s.N / t * 1e-9;
       char name[64];

@@ -11,6 +11,7 @@
 #include <cstring>
 #include <fstream>
 #include <iterator>
+#include <random>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -524,6 +525,76 @@ float max_diff(const float* a, const float* b, size_t n) {
 }  // namespace
 
 // Needs the converted golden models (CTest runs convert_golden_models first: a fixture).
+TEST_CASE("C API: damaged model bytes (seeded): refused with a message, or loaded and run; never a crash") {
+  // Each case damages a copy of a converted golden model in memory: a few bytes changed in the
+  // header and tensor table (the first 32 KiB), a 64-bit field there set to a huge value, the
+  // file cut short, or bytes changed anywhere (tensor data too). The loader must refuse with a
+  // format or model error and a message, or accept, in which case a stream on it must run a
+  // frame (weights may now be NaN) or fail with a status: the process must survive all.
+  const std::string g = std::string(MUT3R_TEST_DATA) + "/golden/tiny-dpt";
+  mut3r::NpyArray in;
+  std::string err;
+  REQUIRE(mut3r::npy_read(g + "/inputs/img_000.npy", &in, &err) == Status::ok);
+  int refused = 0, ran = 0;
+  for (const char* name : {"tiny-dpt", "tiny-linear"}) {
+    const std::string path = golden_gguf(name);
+    REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
+    std::ifstream f(path, std::ios::binary);
+    const std::vector<unsigned char> good((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+    REQUIRE(good.size() > 65536);
+    std::mt19937 rng(2024);
+    for (int c = 0; c < 150; c++) {
+      CAPTURE(name);
+      CAPTURE(c);
+      std::vector<unsigned char> bad = good;
+      auto pick = [&](size_t n) { return size_t(rng() % n); };
+      switch (c % 4) {
+        case 0:
+          for (int i = 0, n = 1 + int(pick(8)); i < n; i++) bad[pick(32768)] = (unsigned char)rng();
+          break;
+        case 1: {
+          const uint64_t huge = uint64_t(1) << (32 + pick(31));
+          std::memcpy(&bad[pick(32768 - 8)], &huge, 8);
+          break;
+        }
+        case 2: bad.resize(pick(bad.size())); break;
+        default:
+          for (int i = 0, n = 1 + int(pick(64)); i < n; i++) bad[pick(bad.size())] = (unsigned char)rng();
+      }
+      mut3r_model* m = nullptr;
+      const int rc = mut3r_model_load_memory(bad.data(), bad.size(), &m);
+      if (rc != MUT3R_OK) {
+        CHECK((rc == MUT3R_FORMAT_ERROR || rc == MUT3R_MODEL_MISMATCH || rc == MUT3R_UNSUPPORTED));
+        CHECK(m == nullptr);
+        CHECK(std::string(mut3r_last_error()).size() > 0);
+        refused++;
+        continue;
+      }
+      REQUIRE(m != nullptr);
+      mut3r_stream_options opt;
+      mut3r_stream_options_init(&opt);
+      opt.width = 80;
+      opt.height = 48;
+      opt.threads = 1;
+      mut3r_stream* s = nullptr;
+      if (mut3r_stream_create(m, &opt, &s) == MUT3R_OK) {
+        mut3r_frame fr;
+        const int rs = mut3r_stream_step(s, in.data.data(), &fr);
+        CHECK((rs == MUT3R_OK || std::string(mut3r_last_error()).size() > 0));
+        ran++;
+        mut3r_stream_free(s);
+      } else {
+        CHECK(std::string(mut3r_last_error()).size() > 0);
+      }
+      mut3r_model_free(m);
+    }
+  }
+  MESSAGE("damaged models: " << refused << " refused, " << ran << " ran a frame");
+  // Both outcomes occur: the damage is not all in one place.
+  CHECK(refused > 10);
+  CHECK(ran > 10);
+}
+
 TEST_CASE("C API: a golden model through the C interface") {
   const std::string path = golden_gguf("tiny-dpt");
   REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");

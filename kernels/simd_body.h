@@ -693,13 +693,15 @@ struct Body {
     att_scores<NV>(qr, hd, kt, s);
   }
 
-  // o[BQ][NC vectors] = o * alpha + p[BQ][nk] . v[nk][NC vectors]
+  // o[BQ][NC vectors] = o * alpha + p[BQ][nk] . v[nk][NC vectors]; alpha null: o = p . v
+  // (the first key block: o is not read).
   template <int NC>
   static void att_pv(const float* p, int nk, const float* vb, int64_t ldv, float* o, int ldo,
                      const float* alpha) {
     V acc[BQ][NC];
     for (int i = 0; i < BQ; i++)
-      for (int c = 0; c < NC; c++) acc[i][c] = V::load_aligned(o + i * ldo + c * W) * V(alpha[i]);
+      for (int c = 0; c < NC; c++)
+        acc[i][c] = alpha ? V::load_aligned(o + i * ldo + c * W) * V(alpha[i]) : V(0.0f);
     for (int kk = 0; kk < nk; kk++) {
       const float* vr = vb + kk * ldv;
       V vv[NC];
@@ -788,7 +790,6 @@ struct Body {
           lsum[i] = V(0.0f);
           gq[i] = a.pair_g ? 1.0f - a.pair_g[qi] : 0.0f;
         }
-        std::fill(o, o + BQ * hd, 0.0f);
         for (int kbk = 0; kbk < nkb; kbk++) {
           const int key0 = kbk * BK;
           const int nkv = std::min(BK, nk - key0), nv = (nkv + W - 1) / W;  // keys, vectors
@@ -825,7 +826,7 @@ struct Body {
           const float* vb = a.v + int64_t(key0) * a.ldv + h * hd;
           for (int d0 = 0; d0 < hd; d0 += DC * W) {
             const int nc = std::min(DC, (hd - d0) / W);
-            att_pv_upto<DC>(nc, s, nkv, vb + d0, a.ldv, o + d0, hd, alpha);
+            att_pv_upto<DC>(nc, s, nkv, vb + d0, a.ldv, o + d0, hd, kbk > 0 ? alpha : nullptr);
           }
         }
         for (int i = 0; i < nq; i++) lrow[i] = xsimd::hadd(lsum[i]);

@@ -297,14 +297,22 @@ struct Q8Gemm {
     const int64_t np = (N + NR - 1) / NR;
     const int nkb = int((nbk + KCB - 1) / KCB);
     const int kcb = int((nbk + nkb - 1) / nkb);
-    WorkCounter row_groups, panels;
+    WorkCounter row_groups;
+    StealRanges panels;
 #pragma omp parallel num_threads(threads_for(double(M) * N * K / 4))
     {
       const int t = team_id(), nt = team_size();
+      // Enough panels: each thread has a contiguous range of them (all rows; the int8
+      // convolution's neighbouring pixel panels share input rows) and takes from the back of
+      // the others' when its own is done.
+      const bool shared = np >= int64_t(kMinUnitsPerThread) * nt && nt <= StealRanges::kMax;
+      if (shared) panels.start(t, nt, np);
       if (x) {  // rows in groups of 8 from the shared counter
         for (int64_t g = row_groups.take(); g * 8 < M; g = row_groups.take())
           for (int64_t m = g * 8; m < std::min(M, g * 8 + 8); m++)
             quantize_row(x + m * ldx, nbk, qa.q + m * qa.Kp, qa.d + m * nbk);
+      }
+      if (x || shared) {
 #pragma omp barrier
       }
       alignas(64) int32_t bq[KCB * 8 * NR];
@@ -341,9 +349,9 @@ struct Q8Gemm {
           }
         }
       };
-      if (np >= int64_t(kMinUnitsPerThread) * nt) {  // panels from the shared counter
-        for (int64_t p = panels.take(); p < np; p = panels.take())
-          tiles(p * NR, std::min(N, p * NR + NR), 0, M);
+      if (shared) {
+        for (int64_t lo, hi; panels.take(t, nt, 1, 1, &lo, &hi);)
+          for (int64_t p = lo; p < hi; p++) tiles(p * NR, std::min(N, p * NR + NR), 0, M);
       } else {
         // Few panels: a static split of the columns in whole vectors (balanced even when N is
         // not a multiple of the panel width), and of the rows too if there are fewer panels

@@ -226,17 +226,16 @@ struct Body {
     const int64_t np = (N + NR - 1) / NR;
     const int nkb = int(std::max<int64_t>(1, (K + kc_cap - 1) / kc_cap));
     const int kcb = int(std::min<int64_t>(kc_cap, ((K + nkb - 1) / nkb + 7) / 8 * 8));
-    constexpr int kMaxCountedKBlocks = 8;
-    WorkCounter next_panel[kMaxCountedKBlocks];  // one per K block (kb_outer), or [0]
+    StealRanges panels;
 #pragma omp parallel num_threads(threads_for(double(M) * N * K))
     {
       const int t = team_id(), nt = team_size();
-      // Enough panels: each thread takes the next from a shared counter (all rows). Else
-      // threads split the columns in whole vectors (so that e.g. N = 192, three 64-wide
-      // panels, is halved on two threads), and the rows as well if there are fewer panels
-      // than threads.
-      const bool counted = np >= int64_t(kMinUnitsPerThread) * nt &&
-                           (order == Order::panel_outer || nkb <= kMaxCountedKBlocks);
+      // Enough panels: each thread has a contiguous range of them (all rows; neighbouring
+      // pixel panels of a convolution share input rows) and takes from the back of the
+      // others' when its own is done. Else threads split the columns in whole vectors (so
+      // that e.g. N = 192, three 64-wide panels, is halved on two threads), and the rows as
+      // well if there are fewer panels than threads.
+      const bool counted = np >= int64_t(kMinUnitsPerThread) * nt && nt <= StealRanges::kMax;
       const int tn = int(std::min<int64_t>(nt, np));
       const int tm = std::max(1, nt / tn);
       int64_t n_lo = 0, n_hi = 0, m_lo = 0, m_hi = 0;
@@ -274,17 +273,23 @@ struct Body {
         for (int kb = 0; kb < nkb; kb++) {
           if (kb > 0) {
 #pragma omp barrier
-          }  // every panel's previous K block is done
-          for (int64_t p = next_panel[kb].take(); p < np; p = next_panel[kb].take()) {
-            n_hi = std::min(N, p * NR + NR);
-            step(kb, p * NR);
-          }
+          }  // every panel's previous K block is done, and no thread is still taking
+          panels.start(t, nt, np);
+#pragma omp barrier
+          for (int64_t lo, hi; panels.take(t, nt, 1, 1, &lo, &hi);)
+            for (int64_t p = lo; p < hi; p++) {
+              n_hi = std::min(N, p * NR + NR);
+              step(kb, p * NR);
+            }
         }
       } else if (counted) {
-        for (int64_t p = next_panel[0].take(); p < np; p = next_panel[0].take()) {
-          n_hi = std::min(N, p * NR + NR);
-          for (int kb = 0; kb < nkb; kb++) step(kb, p * NR);
-        }
+        panels.start(t, nt, np);
+#pragma omp barrier
+        for (int64_t lo, hi; panels.take(t, nt, 1, 1, &lo, &hi);)
+          for (int64_t p = lo; p < hi; p++) {
+            n_hi = std::min(N, p * NR + NR);
+            for (int kb = 0; kb < nkb; kb++) step(kb, p * NR);
+          }
       } else if (order == Order::kb_outer) {
         for (int kb = 0; kb < nkb; kb++)
           for (int64_t n0 = n_lo; n0 < n_hi; n0 += NR) step(kb, n0);
@@ -606,7 +611,7 @@ struct Body {
     const int64_t out_plane = a.out_plane ? a.out_plane : int64_t(rows) * Wo;
     const float sy = Ho > 1 ? float(h - 1) / float(Ho - 1) : 0.0f;
     const float sx = Wo > 1 ? float(w - 1) / float(Wo - 1) : 0.0f;
-    WorkCounter next_rows;
+    StealRanges out_rows;
 #pragma omp parallel num_threads(threads_for(double(C) * rows * Wo * 4))
     {
       int32_t x0[8192];  // per output column: left input column and its weight
@@ -627,13 +632,14 @@ struct Body {
       for (int j = 0; j < nchunk; j++)
         for (int i = 0; i < W; i++) perm[j * W + i] = x0[j * W + i] - x0[j * W];
       alignas(64) float row[4096 + 16] = {};  // the vertically blended input row
+      // Output rows of each channel in turn, a contiguous range per thread (neighbours share
+      // input rows), runs of 8 taken from the others' ranges when a thread's own is done.
       const int64_t n_items = int64_t(C) * rows;
+      const int t = team_id(), nt = std::min(team_size(), StealRanges::kMax);
+      if (t < nt) out_rows.start(t, nt, n_items);
+#pragma omp barrier
       for (int64_t item = 0, end = 0;; item++) {  // one output row of one channel
-        if (item == end) {  // the next 8 rows from the shared counter
-          item = next_rows.take() * 8;
-          if (item >= n_items) break;
-          end = std::min(n_items, item + 8);
-        }
+        if (item == end && (t >= nt || !out_rows.take(t, nt, 8, 16, &item, &end))) break;
         const int c = int(item / rows), oy = r0 + int(item % rows);
         const float fy = sy * float(oy);
         const int y0 = std::min(int(fy), h - 1), y1 = std::min(y0 + 1, h - 1);

@@ -235,11 +235,11 @@ struct Body {
       // others' when its own is done. Else threads split the columns in whole vectors (so
       // that e.g. N = 192, three 64-wide panels, is halved on two threads), and the rows as
       // well if there are fewer panels than threads.
-      const bool counted = np >= int64_t(kMinUnitsPerThread) * nt && nt <= StealRanges::kMax;
+      const bool shared = np >= int64_t(kMinUnitsPerThread) * nt && nt <= StealRanges::kMax;
       const int tn = int(std::min<int64_t>(nt, np));
       const int tm = std::max(1, nt / tn);
       int64_t n_lo = 0, n_hi = 0, m_lo = 0, m_hi = 0;
-      if (counted) {
+      if (shared) {
         m_hi = M;
       } else if (t < tn * tm) {
         split_range(N, t % tn, tn, W, &n_lo, &n_hi);
@@ -269,7 +269,7 @@ struct Body {
           }
         }
       };
-      if (counted && order == Order::kb_outer) {
+      if (shared && order == Order::kb_outer) {
         for (int kb = 0; kb < nkb; kb++) {
           if (kb > 0) {
 #pragma omp barrier
@@ -282,7 +282,7 @@ struct Body {
               step(kb, p * NR);
             }
         }
-      } else if (counted) {
+      } else if (shared) {
         panels.start(t, nt, np);
 #pragma omp barrier
         for (int64_t lo, hi; panels.take(t, nt, 1, 1, &lo, &hi);)

@@ -18,15 +18,16 @@ namespace kernels {
 size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int n_threads) {
   (void)n_q; (void)n_heads;
   const size_t T = size_t(std::max(n_threads, 1));
-  // Reference: per thread one score row and one running per-key probability sum.
-  const size_t generic = T * size_t(n_k) * 2;
+  // Reference: per thread one score row; per probe chunk one row of per-key sums.
+  const size_t generic = (T + size_t(att_probe_chunks(int(T)))) * size_t(n_k);
   // Vector variants (blocks of at most kAttMaxQueryBlock queries x kAttMaxKeyBlock keys),
   // per thread: K^T of one head, the score block, the output block, the block's logits for
   // the probe, padded key bias, gate and per-key sums, the block maxima (key blocks of at
-  // least 4) and alignment slack.
+  // least 4) and alignment slack; then one row of per-key sums per probe chunk.
   const size_t BQ = kAttMaxQueryBlock, BK = kAttMaxKeyBlock;
   const size_t nkp = size_t(n_k) + BK, hd = size_t(head_dim);
-  const size_t simd = T * (nkp * hd + BQ * BK + BQ * hd + BQ * nkp + 3 * nkp + BQ * (nkp / 4) + 8 * 16);
+  const size_t simd = T * (nkp * hd + BQ * BK + BQ * hd + BQ * nkp + 3 * nkp + BQ * (nkp / 4) + 8 * 16) +
+                      size_t(att_probe_chunks(int(T))) * nkp + 16;  // the probe's chunk sums
   return std::max(generic, simd);
 }
 
@@ -34,8 +35,11 @@ void attention_generic(const AttentionArgs& a) {
   const int T = max_threads();
   const int nk = a.n_k, hd = a.head_dim;
   float* rows = a.scratch;
-  float* psums = a.scratch + size_t(T) * nk;
-  if (a.key_prob_sum) std::memset(psums, 0, sizeof(float) * size_t(T) * nk);
+  // The probe's sums per chunk of consecutive (head, query) rows, added in chunk order at the
+  // end: the same bits on any thread count (att_probe_chunks).
+  const int64_t n_rows = int64_t(a.n_heads) * a.n_q;
+  const int64_t n_chunks = std::min<int64_t>(n_rows, att_probe_chunks(T));
+  float* chunk_sums = a.scratch + size_t(T) * nk;
   // beta == 1: the pairwise gate is a factor on the exponentials (no log per element).
   const bool pair_mul = a.pair_g && a.pair_beta == 1.0f;
 
@@ -47,10 +51,12 @@ void attention_generic(const AttentionArgs& a) {
     const int tid = 0;
 #endif
     float* s = rows + size_t(tid) * nk;
-    float* ps = psums + size_t(tid) * nk;
-#pragma omp for collapse(2) schedule(static)
-    for (int h = 0; h < a.n_heads; h++) {
-      for (int qi = 0; qi < a.n_q; qi++) {
+#pragma omp for schedule(static)
+    for (int64_t c = 0; c < n_chunks; c++) {
+      float* ps = chunk_sums + size_t(c) * nk;
+      if (a.key_prob_sum) std::memset(ps, 0, sizeof(float) * size_t(nk));
+      for (int64_t r = n_rows * c / n_chunks; r < n_rows * (c + 1) / n_chunks; r++) {
+        const int h = int(r / a.n_q), qi = int(r % a.n_q);
         const float* qv = a.q + qi * a.ldq + h * hd;
         float mx = -INFINITY;
         for (int k = 0; k < nk; k++) {
@@ -88,11 +94,9 @@ void attention_generic(const AttentionArgs& a) {
       }
     }
   }
-  if (a.key_prob_sum) {
-    // Fixed reduction order: deterministic for a fixed thread count.
-    for (int t = 0; t < T; t++)
-      for (int k = 0; k < nk; k++) a.key_prob_sum[k] += psums[size_t(t) * nk + k];
-  }
+  if (a.key_prob_sum)
+    for (int64_t c = 0; c < n_chunks; c++)
+      for (int k = 0; k < nk; k++) a.key_prob_sum[k] += chunk_sums[size_t(c) * nk + k];
 }
 
 }  // namespace kernels

@@ -75,6 +75,10 @@ struct Epi {
 // (attention_scratch_floats) assumes; key blocks hold 64 keys at most.
 constexpr int kAttMaxQueryBlock = 16;
 constexpr int kAttMaxKeyBlock = 64;
+// The probe's per-key probability sums are kept per chunk of consecutive (head, query block)
+// items, at least 32 chunks and 4 per thread, each chunk run whole by one thread; the chunks'
+// sums are added in chunk order: the same bits whichever thread runs which chunk.
+MUT3R_ALWAYS_INLINE int att_probe_chunks(int n_threads) { return std::max(32, 4 * n_threads); }
 
 // Threads for a parallel region doing about `work` multiply-adds: tiny ops stay on one thread
 // (waking a team costs more than they do).

@@ -732,7 +732,7 @@ struct Body {
 
   static size_t att_thread_floats(int n_k, int hd) {
     const size_t nkp = size_t((n_k + BK - 1) / BK) * BK;
-    return nkp * size_t(hd) + size_t(BQ) * BK + size_t(BQ) * hd + size_t(BQ) * nkp + 3 * nkp +
+    return nkp * size_t(hd) + size_t(BQ) * BK + size_t(BQ) * hd + size_t(BQ) * nkp + 2 * nkp +
            size_t(BQ) * (nkp / BK) + 8 * 16;
   }
 
@@ -752,12 +752,14 @@ struct Body {
       return reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(p) + 63) & ~uintptr_t(63));
     };
     const int used = std::min(T, threads_for(double(a.n_q) * nk * hd * a.n_heads * 2));
-    int team = 1;  // the team OpenMP actually gave (may be smaller than asked)
-    StealRanges items;  // (head, query block) items; consecutive ones share the head's K^T
+    const int64_t n_items = int64_t(a.n_heads) * nqb;
+    // The probe's sums per chunk of items (att_probe_chunks), after the threads' areas.
+    const int64_t n_chunks = std::min<int64_t>(n_items, att_probe_chunks(T));
+    float* chunk_sums = align16(a.scratch + size_t(T) * per);
+    StealRanges ranges;  // of items, or of chunks with the probe
 #pragma omp parallel num_threads(used)
     {
       const int t = team_id(), nt = team_size();
-      if (t == 0) team = nt;
       float* base = a.scratch + size_t(t) * per;
       float* kt = align16(base);
       float* s = align16(kt + size_t(nkp) * hd);
@@ -765,12 +767,11 @@ struct Body {
       float* lg = align16(o + BQ * hd);
       float* kbias = align16(lg + size_t(BQ) * nkp);
       float* gpad = align16(kbias + nkp);
-      float* ps = align16(gpad + nkp);
-      float* mblk = align16(ps + nkp);  // [BQ][nkb] running max when each key block was seen
+      float* mblk = align16(gpad + nkp);  // [BQ][nkb] running max when each key block was seen
+      float* ps = nullptr;                // the probe: the current chunk's per-key sums
       for (int kk = 0; kk < nkp; kk++) {
         kbias[kk] = kk < nk ? (a.key_bias ? a.key_bias[kk] : 0.0f) : -INFINITY;
         gpad[kk] = kk < nk && a.pair_g ? a.pair_g[kk] : 0.0f;
-        ps[kk] = 0.0f;
       }
       int cur = -1;
       const V vscale(a.scale), veps(a.pair_eps), vbeta(a.pair_beta), one(1.0f);
@@ -852,33 +853,40 @@ struct Body {
           }
         }
       };
-      const int64_t n_items = int64_t(a.n_heads) * nqb;
-      if (probe || nt > StealRanges::kMax) {  // static: each thread's probability sums cover fixed items
-        int64_t lo, hi;
-        split_range(n_items, t, nt, 1, &lo, &hi);
+      auto run_items = [&](int64_t lo, int64_t hi) __attribute__((always_inline)) {
         for (int64_t item = lo; item < hi; item++) query_block(int(item / nqb), int(item % nqb));
-      } else {  // the static ranges, the faster threads then taking from the others' ends
-        items.start(t, nt, n_items);
+      };
+      auto run_chunk = [&](int64_t c) {  // the probe: its items, its own row of sums
+        ps = chunk_sums + size_t(c) * nkp;
+        std::fill(ps, ps + nkp, 0.0f);
+        run_items(n_items * c / n_chunks, n_items * (c + 1) / n_chunks);
+      };
+      // The static ranges, the faster threads then taking from the others' ends.
+      if (nt > StealRanges::kMax) {  // the plain static split
+        int64_t lo, hi;
+        split_range(probe ? n_chunks : n_items, t, nt, 1, &lo, &hi);
+        if (probe)
+          for (int64_t c = lo; c < hi; c++) run_chunk(c);
+        else
+          run_items(lo, hi);
+      } else if (probe) {  // whole chunks
+        ranges.start(t, nt, n_chunks);
+#pragma omp barrier
+        for (int64_t lo, hi; ranges.take(t, nt, 1, 1, &lo, &hi);)
+          for (int64_t c = lo; c < hi; c++) run_chunk(c);
+      } else {
+        ranges.start(t, nt, n_items);
 #pragma omp barrier
         // Runs of 4 query blocks; a thief transposes K for its first item of a head, worth a
         // few query blocks, so it leaves a range with fewer than 8 to its owner.
-        for (int64_t lo, hi; items.take(t, nt, 4, 8, &lo, &hi);)
-          for (int64_t item = lo; item < hi; item++) query_block(int(item / nqb), int(item % nqb));
+        for (int64_t lo, hi; ranges.take(t, nt, 4, 8, &lo, &hi);) run_items(lo, hi);
       }
     }
-    if (probe) {  // fixed order over threads: deterministic for a fixed thread count
-      for (int t = 0; t < team; t++) {
-        float* base = a.scratch + size_t(t) * per;
-        float* kt = align16(base);
-        float* s = align16(kt + size_t(nkp) * hd);
-        float* o = align16(s + BQ * BK);
-        float* lg = align16(o + BQ * hd);
-        float* kbias = align16(lg + size_t(BQ) * nkp);
-        float* gpad = align16(kbias + nkp);
-        float* ps = align16(gpad + nkp);
-        for (int kk = 0; kk < nk; kk++) a.key_prob_sum[kk] += ps[kk];
+    if (probe)  // in chunk order: the same bits whoever ran which chunk
+      for (int64_t c = 0; c < n_chunks; c++) {
+        const float* cs = chunk_sums + size_t(c) * nkp;
+        for (int kk = 0; kk < nk; kk++) a.key_prob_sum[kk] += cs[kk];
       }
-    }
   }
 
   // ---- RoPE2D -------------------------------------------------------------------------------

@@ -492,6 +492,34 @@ TEST_CASE("work sharing: stolen ranges hand out every item once, owners front to
   for (int64_t i = 0; i < n; i++) CHECK_MESSAGE(seen[size_t(i)] == 1, "item " << i);
 }
 
+TEST_CASE("attention: the same bits on 1, 2 and 3 threads, with the probe's per-key sums, every variant") {
+  // Each query row is computed the same way whoever runs it, and the probe's sums are kept per
+  // fixed chunk of items and added in chunk order (at least 32 chunks): no bit depends on the
+  // thread count or on which thread ran what. 197 queries and 4 heads: 132 items on AVX-512.
+  for_each_isa([&] {
+    const int n = 197, heads = 4, hd = 64, C = heads * hd;
+    const auto qkv = randn(size_t(n) * 3 * C, 95);
+    const int before = k::max_threads();
+    std::vector<float> o1, p1;
+    for (int t : {1, 2, 3}) {
+      CAPTURE(t);
+      k::set_threads(t);
+      std::vector<float> o(size_t(n) * C), p(size_t(n), 0.0f);
+      std::vector<float> scratch(k::attention_scratch_floats(n, n, heads, hd, k::max_threads()));
+      k::AttentionArgs a;
+      a.n_q = a.n_k = n; a.n_heads = heads; a.head_dim = hd;
+      a.q = qkv.data(); a.k = qkv.data() + C; a.v = qkv.data() + 2 * C;
+      a.ldq = a.ldk = a.ldv = 3 * C; a.ldo = C; a.scale = 0.125f; a.scratch = scratch.data();
+      a.out = o.data(); a.key_prob_sum = p.data();
+      k::attention(a);
+      if (o1.empty()) { o1 = o; p1 = p; }
+      CHECK(std::memcmp(o.data(), o1.data(), o.size() * 4) == 0);
+      CHECK(std::memcmp(p.data(), p1.data(), p.size() * 4) == 0);
+    }
+    k::set_threads(before);
+  });
+}
+
 TEST_CASE("linear and attention: bitwise deterministic for a fixed thread count") {
   for_each_isa([&] {
     const int M = 37, K = 300, N = 70;

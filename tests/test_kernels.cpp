@@ -492,6 +492,21 @@ TEST_CASE("work sharing: stolen ranges hand out every item once, owners front to
   for (int64_t i = 0; i < n; i++) CHECK_MESSAGE(seen[size_t(i)] == 1, "item " << i);
 }
 
+namespace {
+// Self-attention of n tokens over a packed [n, 3C] qkv buffer (q, k, v side by side), with the
+// probe's per-key sums into key_prob_sum.
+k::AttentionArgs packed_self_attention(const std::vector<float>& qkv, int n, int heads, int hd, float scale,
+                                       float* scratch, float* out, float* key_prob_sum) {
+  const int C = heads * hd;
+  k::AttentionArgs a;
+  a.n_q = a.n_k = n; a.n_heads = heads; a.head_dim = hd;
+  a.q = qkv.data(); a.k = qkv.data() + C; a.v = qkv.data() + 2 * C;
+  a.ldq = a.ldk = a.ldv = 3 * C; a.ldo = C; a.scale = scale; a.scratch = scratch;
+  a.out = out; a.key_prob_sum = key_prob_sum;
+  return a;
+}
+}  // namespace
+
 TEST_CASE("attention: the same bits on 1, 2 and 3 threads, with the probe's per-key sums, every variant") {
   // Each query row is computed the same way whoever runs it, and the probe's sums are kept per
   // fixed chunk of items and added in chunk order (at least 32 chunks): no bit depends on the
@@ -506,12 +521,7 @@ TEST_CASE("attention: the same bits on 1, 2 and 3 threads, with the probe's per-
       k::set_threads(t);
       std::vector<float> o(size_t(n) * C), p(size_t(n), 0.0f);
       std::vector<float> scratch(k::attention_scratch_floats(n, n, heads, hd, k::max_threads()));
-      k::AttentionArgs a;
-      a.n_q = a.n_k = n; a.n_heads = heads; a.head_dim = hd;
-      a.q = qkv.data(); a.k = qkv.data() + C; a.v = qkv.data() + 2 * C;
-      a.ldq = a.ldk = a.ldv = 3 * C; a.ldo = C; a.scale = 0.125f; a.scratch = scratch.data();
-      a.out = o.data(); a.key_prob_sum = p.data();
-      k::attention(a);
+      k::attention(packed_self_attention(qkv, n, heads, hd, 0.125f, scratch.data(), o.data(), p.data()));
       if (o1.empty()) { o1 = o; p1 = p; }
       CHECK(std::memcmp(o.data(), o1.data(), o.size() * 4) == 0);
       CHECK(std::memcmp(p.data(), p1.data(), p.size() * 4) == 0);
@@ -533,14 +543,8 @@ TEST_CASE("linear and attention: bitwise deterministic for a fixed thread count"
     const auto qkv = randn(size_t(n) * 3 * C, 93);
     std::vector<float> o1(size_t(n) * C), o2(size_t(n) * C), p1(size_t(n), 0.0f), p2(size_t(n), 0.0f);
     std::vector<float> scratch(k::attention_scratch_floats(n, n, heads, hd, k::max_threads()));
-    k::AttentionArgs a;
-    a.n_q = a.n_k = n; a.n_heads = heads; a.head_dim = hd;
-    a.q = qkv.data(); a.k = qkv.data() + C; a.v = qkv.data() + 2 * C;
-    a.ldq = a.ldk = a.ldv = 3 * C; a.ldo = C; a.scale = 0.25f; a.scratch = scratch.data();
-    a.out = o1.data(); a.key_prob_sum = p1.data();
-    k::attention(a);
-    a.out = o2.data(); a.key_prob_sum = p2.data();
-    k::attention(a);
+    k::attention(packed_self_attention(qkv, n, heads, hd, 0.25f, scratch.data(), o1.data(), p1.data()));
+    k::attention(packed_self_attention(qkv, n, heads, hd, 0.25f, scratch.data(), o2.data(), p2.data()));
     CHECK(std::memcmp(o1.data(), o2.data(), o1.size() * 4) == 0);
     CHECK(std::memcmp(p1.data(), p2.data(), p1.size() * 4) == 0);
   });

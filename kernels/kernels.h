@@ -174,8 +174,8 @@ void transpose(const float* src, int64_t rows, int64_t cols, int64_t lds, float*
                int64_t ldd);
 
 float fp16_round(float x);   // float -> IEEE half (round to nearest even) -> float
-int max_threads();           // threads the kernels use
-void set_threads(int n);     // 0 = OpenMP default
+int max_threads();           // threads the kernels use, for the calling thread
+void set_threads(int n);     // for the calling thread; 0 = OpenMP default
 
 // --- instruction-set variants -------------------------------------------------------------
 //

@@ -13,7 +13,9 @@ namespace mut3r {
 namespace kernels {
 
 namespace {
-int g_threads = 0;
+// Per calling thread, as OpenMP's own thread count is: streams stepped from two threads each
+// set theirs without changing the other's (a stream's arena is planned for its count).
+thread_local int g_threads = 0;
 }
 
 int max_threads() {

@@ -81,6 +81,7 @@ struct Stream::Impl {
   const ModelConfig* cfg = nullptr;
   const ModelWeights* weights = nullptr;
   StreamOptions opt;
+  int threads = 1;  // the kernels' thread count, fixed at creation (the arena is planned for it)
   Arena arena;
   StreamState state;
   HugePageBuffer owned;  // arena memory we allocated (empty if the caller's)
@@ -211,7 +212,8 @@ Status Stream::create(const Model& model, const StreamOptions& opt, std::string*
   std::unique_ptr<Impl> im(new (std::nothrow) Impl());
   if (!im) return fail(err, Status::out_of_memory, "out of memory");
   init_impl(*im, model.config(), model.weights(), opt);
-  if (opt.threads > 0) kernels::set_threads(opt.threads);
+  im->threads = opt.threads > 0 ? opt.threads : kernels::max_threads();
+  kernels::set_threads(im->threads);
   im->bytes = plan_bytes(*im, &im->persistent_mark);
   if (opt.arena) {
     if (reinterpret_cast<uintptr_t>(opt.arena) % Arena::kAlign)
@@ -242,7 +244,7 @@ Status Stream::step(const float* image_chw, FrameOutputs* out, std::string* err)
   if (!image_chw) return fail(err, Status::invalid_argument, "image is null");
   Impl& im = *impl_;
   Ctx c = im.ctx();
-  if (im.opt.threads > 0) kernels::set_threads(im.opt.threads);
+  kernels::set_threads(im.threads);  // this thread's kernels: the count the arena was planned for
   im.arena.release(im.persistent_mark);
   frame_forward(c, &im.state, image_chw, im.frames);
   if (im.arena.overflowed())

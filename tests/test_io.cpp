@@ -14,6 +14,7 @@
 #include <random>
 #include <sstream>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "mut3r/io.h"
@@ -593,6 +594,62 @@ TEST_CASE("C API: damaged model bytes (seeded): refused with a message, or loade
   // Both outcomes occur: the damage is not all in one place.
   CHECK(refused > 10);
   CHECK(ran > 10);
+}
+
+TEST_CASE("C API: two streams of one model stepped at once from two threads, with different thread counts, give their sequential results bit for bit") {
+  // The model is read-only and each stream owns its state and arena, so streams may run
+  // concurrently; the kernels' thread count is the calling thread's (each stream sets its own
+  // before a frame), and a stream's arena was planned for its count.
+  const std::string path = golden_gguf("tiny-dpt");
+  REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
+  mut3r_model* m = nullptr;
+  REQUIRE(mut3r_model_load(path.c_str(), &m) == MUT3R_OK);
+  const std::string g = std::string(MUT3R_TEST_DATA) + "/golden/tiny-dpt";
+  std::vector<mut3r::NpyArray> in(2);
+  std::string err;
+  for (int t = 0; t < 2; t++)
+    REQUIRE(mut3r::npy_read(g + "/inputs/img_00" + std::to_string(t) + ".npy", &in[size_t(t)], &err) == Status::ok);
+  const int kRounds = 6;
+  // Runs kRounds x 2 frames (a reset between rounds) and keeps every frame's points and pose.
+  auto run = [&](int threads, std::vector<float>* got, int* status) {
+    mut3r_stream_options opt;
+    mut3r_stream_options_init(&opt);
+    opt.width = 80;
+    opt.height = 48;
+    opt.threads = threads;
+    mut3r_stream* s = nullptr;
+    *status = mut3r_stream_create(m, &opt, &s);
+    if (*status != MUT3R_OK) return;
+    for (int r = 0; r < kRounds && *status == MUT3R_OK; r++) {
+      for (int t = 0; t < 2 && *status == MUT3R_OK; t++) {
+        mut3r_frame fr;
+        *status = mut3r_stream_step(s, in[size_t(t)].data.data(), &fr);
+        if (*status != MUT3R_OK) break;
+        got->insert(got->end(), fr.pts3d_in_self_view, fr.pts3d_in_self_view + 80 * 48 * 3);
+        got->insert(got->end(), fr.camera_pose, fr.camera_pose + 7);
+      }
+      if (*status == MUT3R_OK) *status = mut3r_stream_reset(s);
+    }
+    mut3r_stream_free(s);
+  };
+  std::vector<float> ref2, ref1, got2, got1;
+  int st = -1;
+  run(2, &ref2, &st);
+  REQUIRE(st == MUT3R_OK);
+  run(1, &ref1, &st);
+  REQUIRE(st == MUT3R_OK);
+  int st2 = -1, st1 = -1;
+  std::thread a([&] { run(2, &got2, &st2); });
+  std::thread b([&] { run(1, &got1, &st1); });
+  a.join();
+  b.join();
+  CHECK(st2 == MUT3R_OK);
+  CHECK(st1 == MUT3R_OK);
+  REQUIRE(got2.size() == ref2.size());
+  REQUIRE(got1.size() == ref1.size());
+  CHECK(std::memcmp(got2.data(), ref2.data(), ref2.size() * sizeof(float)) == 0);
+  CHECK(std::memcmp(got1.data(), ref1.data(), ref1.size() * sizeof(float)) == 0);
+  mut3r_model_free(m);
 }
 
 TEST_CASE("C API: a golden model through the C interface") {

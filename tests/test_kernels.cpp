@@ -15,6 +15,7 @@
 #include <functional>
 #include <random>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "kernels.h"
@@ -452,6 +453,22 @@ TEST_CASE("linear f32 / f16: the same bits on any thread count, every variant") 
       k::set_threads(before);
     }
   });
+}
+
+TEST_CASE("set_threads is the calling thread's: another thread's setting leaves it alone") {
+  // Streams stepped from two threads each set their count; a stream's attention scratch is
+  // planned for its own, so one thread's setting must not reach the other.
+  const int before = k::max_threads();
+  k::set_threads(1);
+  int seen = -1;
+  std::thread other([&] {
+    k::set_threads(3);
+    seen = k::max_threads();
+  });
+  other.join();
+  CHECK(seen == 3);
+  CHECK(k::max_threads() == 1);
+  k::set_threads(before);
 }
 
 TEST_CASE("work sharing: stolen ranges hand out every item once, owners front to back, thieves from the back") {

@@ -104,7 +104,9 @@ unsigned output_flag(const std::string& name);
 struct StreamOptions {
   int width = 0;    // fixed input size in pixels, multiples of the patch size
   int height = 0;
-  int threads = 0;  // 0: OpenMP default
+  // Kernel threads for this stream's frames (0: OpenMP's default at create()); streams of one
+  // model may be stepped at once from different threads, each with its own count.
+  int threads = 0;
   unsigned outputs = output_all;  // OutputFlags; 0: pose and state only
   // Optional caller-owned arena (aligned to 64 bytes); if null, the stream allocates one at
   // create(). Use Stream::plan_arena_bytes to size it.

@@ -21,7 +21,9 @@
  *    *_free functions accept NULL.
  *  - No C++ exception crosses this interface; an allocation failure is MUT3R_OUT_OF_MEMORY.
  *  - A model must outlive every stream created from it; the model is read-only once loaded.
- *    A stream must not be used by two threads at the same time.
+ *    A stream must not be used by two threads at the same time; different streams (of one
+ *    model or not) may be stepped at once from different threads, each with its own
+ *    thread count (mut3r_stream_options.threads).
  *
  * The header is plain C (C89 declarations plus <stddef.h>); it compiles as C and as C++.
  */

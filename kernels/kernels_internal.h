@@ -119,8 +119,8 @@ constexpr int kMinUnitsPerThread = 4;
 // of the fullest other one if at least min_steal items are left there. For loops whose
 // consecutive items share set-up (attention: one K^T per head): an owner's items stay
 // consecutive, and a thief pays the set-up of what it takes. Batches keep the atomic (a full
-// fence on x86) rare. Each thread calls start() before a barrier, then take() until it returns
-// false. For teams of at most kMax threads.
+// fence on x86) rare. Inside a parallel region every thread calls share() (or start(), a
+// barrier of its own, then drain()).
 struct StealRanges {
   static constexpr int kMax = 64;
   struct alignas(64) Range {  // one cache line each: owners do not disturb one another
@@ -130,6 +130,24 @@ struct StealRanges {
   void start(int t, int nt, int64_t n) {
     const uint64_t u0 = uint64_t(n * t / nt), u1 = uint64_t(n * (t + 1) / nt);
     r[t].v.store(u0 << 32 | u1, std::memory_order_relaxed);
+  }
+  // f(lo, hi) for every run this thread takes; after start() and a barrier.
+  template <class F>
+  void drain(int t, int nt, int64_t batch, int64_t min_steal, F&& f) {
+    for (int64_t lo, hi; take(t, nt, batch, min_steal, &lo, &hi);) f(lo, hi);
+  }
+  // The whole protocol for n items: start, a barrier, drain. Teams above kMax threads take
+  // the plain static split instead.
+  template <class F>
+  void share(int t, int nt, int64_t n, int64_t batch, int64_t min_steal, F&& f) {
+    if (nt > kMax) {
+      const int64_t lo = n * t / nt, hi = n * (t + 1) / nt;
+      if (lo < hi) f(lo, hi);
+      return;
+    }
+    start(t, nt, n);
+#pragma omp barrier
+    drain(t, nt, batch, min_steal, f);
   }
   bool take(int t, int nt, int64_t batch, int64_t min_steal, int64_t* lo, int64_t* hi) {
     uint64_t v = r[t].v.load(std::memory_order_relaxed);

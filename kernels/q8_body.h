@@ -306,6 +306,7 @@ struct Q8Gemm {
       // convolution's neighbouring pixel panels share input rows) and takes from the back of
       // the others' when its own is done.
       const bool shared = np >= int64_t(kMinUnitsPerThread) * nt && nt <= StealRanges::kMax;
+      // (start() before the quantizer's barrier, which then serves both, and drain() after.)
       if (shared) panels.start(t, nt, np);
       if (x) {  // rows in groups of 8 from the shared counter
         for (int64_t g = row_groups.take(); g * 8 < M; g = row_groups.take())
@@ -350,8 +351,9 @@ struct Q8Gemm {
         }
       };
       if (shared) {
-        for (int64_t lo, hi; panels.take(t, nt, 1, 1, &lo, &hi);)
+        panels.drain(t, nt, 1, 1, [&](int64_t lo, int64_t hi) {
           for (int64_t p = lo; p < hi; p++) tiles(p * NR, std::min(N, p * NR + NR), 0, M);
+        });
       } else {
         // Few panels: a static split of the columns in whole vectors (balanced even when N is
         // not a multiple of the panel width), and of the rows too if there are fewer panels

@@ -235,7 +235,7 @@ struct Body {
       // others' when its own is done. Else threads split the columns in whole vectors (so
       // that e.g. N = 192, three 64-wide panels, is halved on two threads), and the rows as
       // well if there are fewer panels than threads.
-      const bool shared = np >= int64_t(kMinUnitsPerThread) * nt && nt <= StealRanges::kMax;
+      const bool shared = np >= int64_t(kMinUnitsPerThread) * nt;
       const int tn = int(std::min<int64_t>(nt, np));
       const int tm = std::max(1, nt / tn);
       int64_t n_lo = 0, n_hi = 0, m_lo = 0, m_hi = 0;
@@ -269,27 +269,24 @@ struct Body {
           }
         }
       };
+      // Panels lo..hi, K blocks kb0..kb1 of each.
+      auto panels_of = [&](int kb0, int kb1) {
+        return [&, kb0, kb1](int64_t lo, int64_t hi) {
+          for (int64_t p = lo; p < hi; p++) {
+            n_hi = std::min(N, p * NR + NR);
+            for (int kb = kb0; kb < kb1; kb++) step(kb, p * NR);
+          }
+        };
+      };
       if (shared && order == Order::kb_outer) {
         for (int kb = 0; kb < nkb; kb++) {
           if (kb > 0) {
 #pragma omp barrier
           }  // every panel's previous K block is done, and no thread is still taking
-          panels.start(t, nt, np);
-#pragma omp barrier
-          for (int64_t lo, hi; panels.take(t, nt, 1, 1, &lo, &hi);)
-            for (int64_t p = lo; p < hi; p++) {
-              n_hi = std::min(N, p * NR + NR);
-              step(kb, p * NR);
-            }
+          panels.share(t, nt, np, 1, 1, panels_of(kb, kb + 1));
         }
       } else if (shared) {
-        panels.start(t, nt, np);
-#pragma omp barrier
-        for (int64_t lo, hi; panels.take(t, nt, 1, 1, &lo, &hi);)
-          for (int64_t p = lo; p < hi; p++) {
-            n_hi = std::min(N, p * NR + NR);
-            for (int kb = 0; kb < nkb; kb++) step(kb, p * NR);
-          }
+        panels.share(t, nt, np, 1, 1, panels_of(0, nkb));
       } else if (order == Order::kb_outer) {
         for (int kb = 0; kb < nkb; kb++)
           for (int64_t n0 = n_lo; n0 < n_hi; n0 += NR) step(kb, n0);
@@ -634,38 +631,37 @@ struct Body {
       alignas(64) float row[4096 + 16] = {};  // the vertically blended input row
       // Output rows of each channel in turn, a contiguous range per thread (neighbours share
       // input rows), runs of 8 taken from the others' ranges when a thread's own is done.
-      const int64_t n_items = int64_t(C) * rows;
-      const int t = team_id(), nt = std::min(team_size(), StealRanges::kMax);
-      if (t < nt) out_rows.start(t, nt, n_items);
-#pragma omp barrier
-      for (int64_t item = 0, end = 0;; item++) {  // one output row of one channel
-        if (item == end && (t >= nt || !out_rows.take(t, nt, 8, 16, &item, &end))) break;
-        const int c = int(item / rows), oy = r0 + int(item % rows);
-        const float fy = sy * float(oy);
-        const int y0 = std::min(int(fy), h - 1), y1 = std::min(y0 + 1, h - 1);
-        const float ly1 = fy - float(y0), ly0 = 1.0f - ly1;
-        const float* upper = a.in + int64_t(c) * in_plane + int64_t(y0 - a.in_row0) * w;
-        const float* lower = a.in + int64_t(c) * in_plane + int64_t(y1 - a.in_row0) * w;
-        int x = 0;
-        for (; x + W <= w; x += W)
-          (V::load_unaligned(upper + x) * V(ly0) + V::load_unaligned(lower + x) * V(ly1)).store_aligned(row + x);
-        for (; x < w; x++) row[x] = upper[x] * ly0 + lower[x] * ly1;
-        row[w] = row[w - 1];
-        float* o = a.out + int64_t(c) * out_plane + int64_t(oy - r0) * Wo;
-        int ox = 0;
-        if constexpr (Tr::LANE_PERMUTE) {  // (a gather measured slower than scalar on Zen 5)
-          for (int j = 0; j < nchunk; j++, ox += W) {
+      out_rows.share(team_id(), team_size(), int64_t(C) * rows, 8, 16, [&](int64_t lo, int64_t hi) {
+        for (int64_t item = lo; item < hi; item++) {  // one output row of one channel
+          const int c = int(item / rows), oy = r0 + int(item % rows);
+          const float fy = sy * float(oy);
+          const int y0 = std::min(int(fy), h - 1), y1 = std::min(y0 + 1, h - 1);
+          const float ly1 = fy - float(y0), ly0 = 1.0f - ly1;
+          const float* upper = a.in + int64_t(c) * in_plane + int64_t(y0 - a.in_row0) * w;
+          const float* lower = a.in + int64_t(c) * in_plane + int64_t(y1 - a.in_row0) * w;
+          int x = 0;
+          for (; x + W <= w; x += W)
+            (V::load_unaligned(upper + x) * V(ly0) + V::load_unaligned(lower + x) * V(ly1))
+                .store_aligned(row + x);
+          for (; x < w; x++) row[x] = upper[x] * ly0 + lower[x] * ly1;
+          row[w] = row[w - 1];
+          float* o = a.out + int64_t(c) * out_plane + int64_t(oy - r0) * Wo;
+          int ox = 0;
+          if constexpr (Tr::LANE_PERMUTE) {  // (a gather measured slower than scalar on Zen 5)
+            for (int j = 0; j < nchunk; j++, ox += W) {
+              const float* rr = row + x0[ox];
+              const V left = Tr::permute(V::load_unaligned(rr), perm + ox);
+              const V right = Tr::permute(V::load_unaligned(rr + 1), perm + ox);
+              (V::load_unaligned(lx0 + ox) * left + V::load_unaligned(lx + ox) * right)
+                  .store_unaligned(o + ox);
+            }
+          }
+          for (; ox < Wo; ox++) {
             const float* rr = row + x0[ox];
-            const V left = Tr::permute(V::load_unaligned(rr), perm + ox);
-            const V right = Tr::permute(V::load_unaligned(rr + 1), perm + ox);
-            (V::load_unaligned(lx0 + ox) * left + V::load_unaligned(lx + ox) * right).store_unaligned(o + ox);
+            o[ox] = lx0[ox] * rr[0] + lx[ox] * rr[1];
           }
         }
-        for (; ox < Wo; ox++) {
-          const float* rr = row + x0[ox];
-          o[ox] = lx0[ox] * rr[0] + lx[ox] * rr[1];
-        }
-      }
+      });
     }
   }
 
@@ -862,24 +858,14 @@ struct Body {
         run_items(n_items * c / n_chunks, n_items * (c + 1) / n_chunks);
       };
       // The static ranges, the faster threads then taking from the others' ends.
-      if (nt > StealRanges::kMax) {  // the plain static split
-        int64_t lo, hi;
-        split_range(probe ? n_chunks : n_items, t, nt, 1, &lo, &hi);
-        if (probe)
+      if (probe) {  // whole chunks
+        ranges.share(t, nt, n_chunks, 1, 1, [&](int64_t lo, int64_t hi) {
           for (int64_t c = lo; c < hi; c++) run_chunk(c);
-        else
-          run_items(lo, hi);
-      } else if (probe) {  // whole chunks
-        ranges.start(t, nt, n_chunks);
-#pragma omp barrier
-        for (int64_t lo, hi; ranges.take(t, nt, 1, 1, &lo, &hi);)
-          for (int64_t c = lo; c < hi; c++) run_chunk(c);
+        });
       } else {
-        ranges.start(t, nt, n_items);
-#pragma omp barrier
         // Runs of 4 query blocks; a thief transposes K for its first item of a head, worth a
         // few query blocks, so it leaves a range with fewer than 8 to its owner.
-        for (int64_t lo, hi; ranges.take(t, nt, 4, 8, &lo, &hi);) run_items(lo, hi);
+        ranges.share(t, nt, n_items, 4, 8, run_items);
       }
     }
     if (probe)  // in chunk order: the same bits whoever ran which chunk

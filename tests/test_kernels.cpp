@@ -507,6 +507,18 @@ TEST_CASE("work sharing: stolen ranges hand out every item once, owners front to
     CHECK(left > 0);
   }
   for (int64_t i = 0; i < n; i++) CHECK_MESSAGE(seen[size_t(i)] == 1, "item " << i);
+
+  // Teams larger than kMax: share() gives each thread its static range (no barrier, nothing
+  // stolen), so it can be driven from one thread too.
+  const int big = k::StealRanges::kMax + 6;
+  std::vector<int> seen_big(300, 0);
+  for (int t = 0; t < big; t++)
+    sr.share(t, big, 300, 4, 8, [&](int64_t a, int64_t b) {
+      CHECK(a == 300 * int64_t(t) / big);
+      CHECK(b == 300 * int64_t(t + 1) / big);
+      for (int64_t i = a; i < b; i++) seen_big[size_t(i)]++;
+    });
+  for (int i = 0; i < 300; i++) CHECK_MESSAGE(seen_big[size_t(i)] == 1, "item " << i);
 }
 
 namespace {

@@ -609,9 +609,12 @@ TEST_CASE("C API: two streams of one model stepped at once from two threads, wit
   std::string err;
   for (int t = 0; t < 2; t++)
     REQUIRE(mut3r::npy_read(g + "/inputs/img_00" + std::to_string(t) + ".npy", &in[size_t(t)], &err) == Status::ok);
-  const int kRounds = 6;
-  // Runs kRounds x 2 frames (a reset between rounds) and keeps every frame's points and pose.
-  auto run = [&](int threads, std::vector<float>* got, int* status) {
+  const int kRounds = 30;
+  // Runs kRounds x 2 frames (a reset between rounds), the two frames in the order given, and
+  // keeps every frame's points and pose. The two streams take the frames in opposite orders,
+  // so that any state they shared would show (a process-wide K^T buffer in attention fails
+  // this every time in 30 rounds; 6 rounds caught it once in three).
+  auto run = [&](int threads, int first, std::vector<float>* got, int* status) {
     mut3r_stream_options opt;
     mut3r_stream_options_init(&opt);
     opt.width = 80;
@@ -623,7 +626,7 @@ TEST_CASE("C API: two streams of one model stepped at once from two threads, wit
     for (int r = 0; r < kRounds && *status == MUT3R_OK; r++) {
       for (int t = 0; t < 2 && *status == MUT3R_OK; t++) {
         mut3r_frame fr;
-        *status = mut3r_stream_step(s, in[size_t(t)].data.data(), &fr);
+        *status = mut3r_stream_step(s, in[size_t(t ^ first)].data.data(), &fr);
         if (*status != MUT3R_OK) break;
         got->insert(got->end(), fr.pts3d_in_self_view, fr.pts3d_in_self_view + 80 * 48 * 3);
         got->insert(got->end(), fr.camera_pose, fr.camera_pose + 7);
@@ -634,13 +637,13 @@ TEST_CASE("C API: two streams of one model stepped at once from two threads, wit
   };
   std::vector<float> ref2, ref1, got2, got1;
   int st = -1;
-  run(2, &ref2, &st);
+  run(2, 0, &ref2, &st);
   REQUIRE(st == MUT3R_OK);
-  run(1, &ref1, &st);
+  run(1, 1, &ref1, &st);
   REQUIRE(st == MUT3R_OK);
   int st2 = -1, st1 = -1;
-  std::thread a([&] { run(2, &got2, &st2); });
-  std::thread b([&] { run(1, &got1, &st1); });
+  std::thread a([&] { run(2, 0, &got2, &st2); });
+  std::thread b([&] { run(1, 1, &got1, &st1); });
   a.join();
   b.join();
   CHECK(st2 == MUT3R_OK);

@@ -111,6 +111,24 @@ struct Body {
     return xsimd::select(under, V(0.0f), p * xsimd::bitwise_cast<V>(e));
   }
 
+  // 2^x for the softmax, which keeps its scores in base 2 (log2 e folded into the scale), for
+  // x <= 0 or -inf (masked keys): Cephes' exp2f polynomial (degree 6 on [-1/2, 1/2], within
+  // 2 ulp) times 2^n put in the exponent bits; 0 below -125. Half the operations of exp(x):
+  // no Cody-Waite reduction, no product with log2 e.
+  static V exp2_nonpos(V x) {
+    using VI = xsimd::batch<int32_t, A>;
+    const V n = xsimd::nearbyint(x);
+    const V f = x - n;  // in [-1/2, 1/2]
+    V p = vfma(V(1.535336188319500e-4f), f, V(1.339887440266574e-3f));
+    p = vfma(p, f, V(9.618437357674640e-3f));
+    p = vfma(p, f, V(5.550332471162809e-2f));
+    p = vfma(p, f, V(2.402264791363012e-1f));
+    p = vfma(p, f, V(6.931472028550421e-1f));
+    p = vfma(p, f, V(1.0f));
+    const VI e = xsimd::bitwise_cast<VI>(p) + (xsimd::to_int(n) << 23);
+    return xsimd::select(x < V(-125.0f), V(0.0f), xsimd::bitwise_cast<V>(e));
+  }
+
   // ---- GEMM micro-kernel: C[R][NR] (+)= A[R][kc] * Bp[kc][NR] ------------------------------
 
   // ACOL: A is column-major (A[r][k] at a[k * lda + r]), as conv_transpose's weights are.
@@ -669,10 +687,11 @@ struct Body {
 
   static constexpr int BQ = Tr::ATT_BQ, BKV = Tr::ATT_BKV, BK = BKV * W, DC = Tr::ATT_DC;
 
-  // s[BQ][NV vectors] = q rows . kt block ([hd][BK]): NV < BKV for a last key block that
-  // holds fewer keys.
+  // s[BQ][NV vectors] = (q rows . kt block ([hd][BK])) * scale + bias (null: none), and each
+  // row's max in mx, from the registers: NV < BKV for a last key block that holds fewer keys.
   template <int NV>
-  static void att_scores(const float* const* qr, int hd, const float* kt, float* s) {
+  static void att_scores(const float* const* qr, int hd, const float* kt, V scale,
+                         const float* bias, float* s, float* mx) {
     V acc[BQ][NV];
     for (int i = 0; i < BQ; i++)
       for (int v = 0; v < NV; v++) acc[i][v] = V(0.0f);
@@ -684,15 +703,24 @@ struct Body {
         for (int v = 0; v < NV; v++) acc[i][v] = vfma(qb, kv[v], acc[i][v]);
       }
     }
-    for (int i = 0; i < BQ; i++)
-      for (int v = 0; v < NV; v++) acc[i][v].store_aligned(s + i * BK + v * W);
+    for (int i = 0; i < BQ; i++) {
+      V m(-INFINITY);
+      for (int v = 0; v < NV; v++) {
+        V x = acc[i][v] * scale;
+        if (bias) x += V::load_aligned(bias + v * W);
+        x.store_aligned(s + i * BK + v * W);
+        m = xsimd::max(m, x);
+      }
+      mx[i] = Tr::hmax(m);
+    }
   }
   template <int NV = BKV>
-  static void att_scores_upto(int nv, const float* const* qr, int hd, const float* kt, float* s) {
+  static void att_scores_upto(int nv, const float* const* qr, int hd, const float* kt, V scale,
+                              const float* bias, float* s, float* mx) {
     if constexpr (NV > 1) {
-      if (nv < NV) return att_scores_upto<NV - 1>(nv, qr, hd, kt, s);
+      if (nv < NV) return att_scores_upto<NV - 1>(nv, qr, hd, kt, scale, bias, s, mx);
     }
-    att_scores<NV>(qr, hd, kt, s);
+    att_scores<NV>(qr, hd, kt, scale, bias, s, mx);
   }
 
   // o[BQ][NC vectors] = o * alpha + p[BQ][nk] . v[nk][NC vectors]; alpha null: o = p . v
@@ -765,12 +793,14 @@ struct Body {
       float* gpad = align16(kbias + nkp);
       float* mblk = align16(gpad + nkp);  // [BQ][nkb] running max when each key block was seen
       float* ps = nullptr;                // the probe: the current chunk's per-key sums
+      // Scores in base 2: the scale, the key bias and the log gate's beta times log2 e.
+      constexpr float kLog2e = 1.44269504088896341f;
       for (int kk = 0; kk < nkp; kk++) {
-        kbias[kk] = kk < nk ? (a.key_bias ? a.key_bias[kk] : 0.0f) : -INFINITY;
+        kbias[kk] = kk < nk ? (a.key_bias ? a.key_bias[kk] * kLog2e : 0.0f) : -INFINITY;
         gpad[kk] = kk < nk && a.pair_g ? a.pair_g[kk] : 0.0f;
       }
       int cur = -1;
-      const V vscale(a.scale), veps(a.pair_eps), vbeta(a.pair_beta), one(1.0f);
+      const V vscale(a.scale * kLog2e), veps(a.pair_eps), vbeta(a.pair_beta * kLog2e), one(1.0f);
       auto query_block = [&](int h, int qb) __attribute__((always_inline)) {
         if (h != cur) {  // K^T of this head, key blocks [hd][BK], padded keys zero
           for (int kbk = 0; kbk < nkb; kbk++) {
@@ -796,28 +826,29 @@ struct Body {
         for (int kbk = 0; kbk < nkb; kbk++) {
           const int key0 = kbk * BK;
           const int nkv = std::min(BK, nk - key0), nv = (nkv + W - 1) / W;  // keys, vectors
-          att_scores_upto(nv, qr, hd, kt + size_t(kbk) * hd * BK, s);
           const bool add_bias = a.key_bias || nkv != nv * W;
+          float bmax[BQ];  // each row's max over this block
+          att_scores_upto(nv, qr, hd, kt + size_t(kbk) * hd * BK, vscale,
+                          add_bias ? kbias + key0 : nullptr, s, bmax);
           for (int i = 0; i < BQ; i++) {
-            V mx(-INFINITY);
-            for (int v = 0; v < nv; v++) {
-              V x = V::load_aligned(s + i * BK + v * W) * vscale;
-              if (add_bias) x += V::load_aligned(kbias + key0 + v * W);
-              if (pair_log) {
+            if (pair_log) {
+              V mx(-INFINITY);
+              for (int v = 0; v < nv; v++) {
                 const V f = xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + key0 + v * W));
-                x = vfma(vbeta, xsimd::log(f), x);
+                const V x = vfma(vbeta, xsimd::log(f), V::load_aligned(s + i * BK + v * W));
+                x.store_aligned(s + i * BK + v * W);
+                mx = xsimd::max(mx, x);
               }
-              x.store_aligned(s + i * BK + v * W);
-              mx = xsimd::max(mx, x);
+              bmax[i] = Tr::hmax(mx);
             }
-            const float m = std::max(mrow[i], Tr::hmax(mx));
-            alpha[i] = m == mrow[i] ? 1.0f : std::exp(mrow[i] - m);  // max unchanged: no rescale
+            const float m = std::max(mrow[i], bmax[i]);
+            alpha[i] = m == mrow[i] ? 1.0f : std::exp2(mrow[i] - m);  // max unchanged: no rescale
             mrow[i] = m;
             if (probe) mblk[i * nkb + kbk] = m;
             V sum(0.0f);
             const V vm(m);
             for (int v = 0; v < nv; v++) {
-              V e = exp_nonpos(V::load_aligned(s + i * BK + v * W) - vm);
+              V e = exp2_nonpos(V::load_aligned(s + i * BK + v * W) - vm);
               if (pair_mul)
                 e *= xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + key0 + v * W));
               e.store_aligned(s + i * BK + v * W);
@@ -842,7 +873,7 @@ struct Body {
           for (int i = 0; i < nq; i++) {
             const float* li = lg + size_t(i) * nkp;
             for (int kbk = 0; kbk < nkb; kbk++) {
-              const V f(std::exp(mblk[i * nkb + kbk] - mrow[i]) / lrow[i]);
+              const V f(std::exp2(mblk[i * nkb + kbk] - mrow[i]) / lrow[i]);
               for (int kk = kbk * BK; kk < std::min((kbk + 1) * BK, nk); kk += W)
                 vfma(V::load_aligned(li + kk), f, V::load_aligned(ps + kk)).store_aligned(ps + kk);
             }

@@ -489,6 +489,7 @@ struct Body {
     }
   }
 
+  static constexpr int kConvPrefetchChannels = 2;
   static void conv2d(const Conv2dArgs& a) {
     if (a.weight.type != WeightType::f32) return conv2d_generic(a);
     if (a.k == 1 && a.stride == 1 && a.pad == 0 && a.w_in == a.w_out && a.c_out < MR)
@@ -529,6 +530,16 @@ struct Body {
           }
           const float* src = plane + int64_t(iy) * a.w_in;
           const int ix0 = run.x0 * s - a.pad + kx;
+          // The same row segment kConvPrefetchChannels planes on, to L1: the panel reads a
+          // row of every input plane, too many streams for the hardware prefetchers, from
+          // beyond L2 (bench_kernels --only conv: 3x3 at 192 x 256 and 384 x 512 12-15%
+          // faster with this).
+          if (kx == 0 && ci + kConvPrefetchChannels < a.c_in) {
+            const uintptr_t ahead = reinterpret_cast<uintptr_t>(src + std::max(0, ix0)) +
+                                    uintptr_t(kConvPrefetchChannels * in_plane) * sizeof(float);
+            for (int i = 0; i < (len * s + 16) * int(sizeof(float)); i += 64)
+              __builtin_prefetch(reinterpret_cast<const void*>(ahead + uintptr_t(i)), 0, 3);
+          }
           if (s == 1) {
             // valid i: 0 <= ix0 + i < w_in
             const int lo = std::min(len, std::max(0, -ix0)), hi = std::max(lo, std::min(len, a.w_in - ix0));

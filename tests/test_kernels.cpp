@@ -678,6 +678,41 @@ TEST_CASE("attention: head dims 8..128, N and N + 1 tokens, cross, every gating 
   });
 }
 
+TEST_CASE("attention: keys masked by a -inf key bias get probability exactly 0, every variant") {
+  // Their values never reach the output, however large, and the probe gives them 0: the
+  // exponential of -inf is 0, not a tiny number (150 keys: a partial last key block; whole
+  // masked vectors and scattered keys).
+  for_each_isa([&] {
+    const int nq = 37, nk = 150, heads = 2, hd = 64, C = heads * hd;
+    const auto q = randn(size_t(nq) * C, 61), kv = randn(size_t(nk) * 2 * C, 62);
+    std::vector<float> bias(size_t(nk), 0.0f);
+    for (int kk = 0; kk < nk; kk++)
+      if (kk % 3 == 1 || (kk >= 64 && kk < 96) || kk == nk - 1) bias[size_t(kk)] = -INFINITY;
+    std::vector<float> out[2], psum[2];
+    for (int big = 0; big < 2; big++) {
+      std::vector<float> v = kv;  // [nk][2C]: k then v
+      for (int kk = 0; kk < nk; kk++)
+        if (bias[size_t(kk)] == -INFINITY)
+          for (int c = 0; c < C; c++) v[size_t(kk) * 2 * C + C + c] = big ? 1e38f : 0.0f;
+      out[big].assign(size_t(nq) * C, 0.0f);
+      psum[big].assign(size_t(nk), 0.0f);
+      std::vector<float> scratch(k::attention_scratch_floats(nq, nk, heads, hd, k::max_threads()));
+      k::AttentionArgs a;
+      a.n_q = nq; a.n_k = nk; a.n_heads = heads; a.head_dim = hd;
+      a.q = q.data(); a.ldq = C; a.k = v.data(); a.ldk = 2 * C; a.v = v.data() + C; a.ldv = 2 * C;
+      a.out = out[big].data(); a.ldo = C; a.scale = 0.125f; a.key_bias = bias.data();
+      a.key_prob_sum = psum[big].data(); a.scratch = scratch.data();
+      k::attention(a);
+    }
+    CHECK(std::memcmp(out[0].data(), out[1].data(), out[0].size() * 4) == 0);
+    for (int kk = 0; kk < nk; kk++)
+      if (bias[size_t(kk)] == -INFINITY) CHECK(psum[1][size_t(kk)] == 0.0f);
+    double total = 0;
+    for (float p : psum[1]) total += p;
+    CHECK(total == doctest::Approx(double(heads) * nq).epsilon(1e-5));
+  });
+}
+
 TEST_CASE("layernorm, ModLN, GELU, SiLU, every variant") {
   for_each_isa([&] {
     for (int C : {1, 8, 33, 768, 1027}) {

@@ -857,7 +857,9 @@ struct Body {
             mrow[i] = m;
             if (probe) mblk[i * nkb + kbk] = m;
             V sum(0.0f);
-            const V vm(m);
+            // No key of the row seen yet (all masked so far): 0, so that their exponentials
+            // are exp2(-inf) = 0, not exp2(-inf - -inf) = NaN.
+            const V vm(m == -INFINITY ? 0.0f : m);
             for (int v = 0; v < nv; v++) {
               V e = exp2_nonpos(V::load_aligned(s + i * BK + v * W) - vm);
               if (pair_mul)

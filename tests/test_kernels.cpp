@@ -680,14 +680,15 @@ TEST_CASE("attention: head dims 8..128, N and N + 1 tokens, cross, every gating 
 
 TEST_CASE("attention: keys masked by a -inf key bias get probability exactly 0, every variant") {
   // Their values never reach the output, however large, and the probe gives them 0: the
-  // exponential of -inf is 0, not a tiny number (150 keys: a partial last key block; whole
-  // masked vectors and scattered keys).
+  // exponential of -inf is 0, not a tiny number (150 keys: a partial last key block; the
+  // first 64 keys masked, whole key blocks of every variant, so that a row's running max is
+  // still -inf when its first keys come; then whole masked vectors and scattered keys).
   for_each_isa([&] {
     const int nq = 37, nk = 150, heads = 2, hd = 64, C = heads * hd;
     const auto q = randn(size_t(nq) * C, 61), kv = randn(size_t(nk) * 2 * C, 62);
     std::vector<float> bias(size_t(nk), 0.0f);
     for (int kk = 0; kk < nk; kk++)
-      if (kk % 3 == 1 || (kk >= 64 && kk < 96) || kk == nk - 1) bias[size_t(kk)] = -INFINITY;
+      if (kk < 64 || kk % 3 == 1 || (kk >= 96 && kk < 112) || kk == nk - 1) bias[size_t(kk)] = -INFINITY;
     std::vector<float> out[2], psum[2];
     for (int big = 0; big < 2; big++) {
       std::vector<float> v = kv;  // [nk][2C]: k then v
@@ -703,6 +704,11 @@ TEST_CASE("attention: keys masked by a -inf key bias get probability exactly 0, 
       a.out = out[big].data(); a.ldo = C; a.scale = 0.125f; a.key_bias = bias.data();
       a.key_prob_sum = psum[big].data(); a.scratch = scratch.data();
       k::attention(a);
+      if (big == 0) {  // against the plain definition, where the masked keys simply drop out
+        const AttnRef r = attention_ref(a);
+        for (float x : out[0]) CHECK(std::isfinite(x));
+        CHECK(nmse(out[0].data(), r.out.data(), out[0].size()) < 1e-10);
+      }
     }
     CHECK(std::memcmp(out[0].data(), out[1].data(), out[0].size() * 4) == 0);
     for (int kk = 0; kk < nk; kk++)

@@ -681,15 +681,17 @@ TEST_CASE("attention: head dims 8..128, N and N + 1 tokens, cross, every gating 
 
 TEST_CASE("attention: keys masked by a -inf key bias get probability exactly 0, every variant") {
   // Their values never reach the output, however large, and the probe gives them 0: the
-  // exponential of -inf is 0, not a tiny number (150 keys: a partial last key block; the
-  // first 64 keys masked, whole key blocks of every variant, so that a row's running max is
-  // still -inf when its first keys come; then whole masked vectors and scattered keys).
+  // exponential of -inf is 0, not a tiny number (230 keys: a partial last key block; the
+  // first 128 keys masked, at least one whole key block on every variant, so that a row's
+  // running max is still -inf when its first keys come; then whole masked vectors and
+  // scattered keys).
+  static_assert(k::kAttMaxKeyBlock <= 128, "the masked front covers a whole key block");
   for_each_isa([&] {
-    const int nq = 37, nk = 150, heads = 2, hd = 64, C = heads * hd;
+    const int nq = 37, nk = 230, heads = 2, hd = 64, C = heads * hd;
     const auto q = randn(size_t(nq) * C, 61), kv = randn(size_t(nk) * 2 * C, 62);
     std::vector<float> bias(size_t(nk), 0.0f);
     for (int kk = 0; kk < nk; kk++)
-      if (kk < 64 || kk % 3 == 1 || (kk >= 96 && kk < 112) || kk == nk - 1) bias[size_t(kk)] = -INFINITY;
+      if (kk < 128 || kk % 3 == 1 || (kk >= 160 && kk < 176) || kk == nk - 1) bias[size_t(kk)] = -INFINITY;
     std::vector<float> out[2], psum[2];
     for (int big = 0; big < 2; big++) {
       std::vector<float> v = kv;  // [nk][2C]: k then v

@@ -696,14 +696,10 @@ struct Body {
 
   // ---- attention --------------------------------------------------------------------------
 
-  // A key block is KH halves of BH keys: the scores of a half fit the registers (BQ x BKV
-  // vectors); the softmax bookkeeping and the P V loop run once per block of BK keys.
-  static constexpr int BQ = Tr::ATT_BQ, BKV = Tr::ATT_BKV, BH = BKV * W, KH = 2, BK = KH * BH,
-                       DC = Tr::ATT_DC;
+  static constexpr int BQ = Tr::ATT_BQ, BKV = Tr::ATT_BKV, BK = BKV * W, DC = Tr::ATT_DC;
 
-  // s[BQ][NV vectors] (row stride BK) = (q rows . kt half ([hd][BH])) * scale + bias (null:
-  // none), and each row's max in mx, from the registers: NV < BKV for a last half that holds
-  // fewer keys.
+  // s[BQ][NV vectors] = (q rows . kt block ([hd][BK])) * scale + bias (null: none), and each
+  // row's max in mx, from the registers: NV < BKV for a last key block that holds fewer keys.
   template <int NV>
   static void att_scores(const float* const* qr, int hd, const float* kt, V scale,
                          const float* bias, float* s, float* mx) {
@@ -712,7 +708,7 @@ struct Body {
       for (int v = 0; v < NV; v++) acc[i][v] = V(0.0f);
     for (int j = 0; j < hd; j++) {
       V kv[NV];
-      for (int v = 0; v < NV; v++) kv[v] = V::load_aligned(kt + j * BH + v * W);
+      for (int v = 0; v < NV; v++) kv[v] = V::load_aligned(kt + j * BK + v * W);
       for (int i = 0; i < BQ; i++) {
         const V qb(qr[i][j]);
         for (int v = 0; v < NV; v++) acc[i][v] = vfma(qb, kv[v], acc[i][v]);
@@ -817,13 +813,13 @@ struct Body {
       int cur = -1;
       const V vscale(a.scale * kLog2e), veps(a.pair_eps), vbeta(a.pair_beta * kLog2e), one(1.0f);
       auto query_block = [&](int h, int qb) __attribute__((always_inline)) {
-        if (h != cur) {  // K^T of this head, halves [hd][BH], padded keys zero
-          for (int hb = 0; hb < nkb * KH; hb++) {
-            float* dst = kt + size_t(hb) * hd * BH;
-            const int key0 = hb * BH, nkey = std::max(0, std::min(BH, nk - key0));
-            if (nkey > 0) transpose(a.k + int64_t(key0) * a.ldk + h * hd, nkey, hd, a.ldk, dst, BH);
+        if (h != cur) {  // K^T of this head, key blocks [hd][BK], padded keys zero
+          for (int kbk = 0; kbk < nkb; kbk++) {
+            float* dst = kt + size_t(kbk) * hd * BK;
+            const int key0 = kbk * BK, nkey = std::min(BK, nk - key0);
+            transpose(a.k + int64_t(key0) * a.ldk + h * hd, nkey, hd, a.ldk, dst, BK);
             for (int j = 0; j < hd; j++)
-              for (int kk = nkey; kk < BH; kk++) dst[j * BH + kk] = 0.0f;
+              for (int kk = nkey; kk < BK; kk++) dst[j * BK + kk] = 0.0f;
           }
           cur = h;
         }
@@ -843,15 +839,8 @@ struct Body {
           const int nkv = std::min(BK, nk - key0), nv = (nkv + W - 1) / W;  // keys, vectors
           const bool add_bias = a.key_bias || nkv != nv * W;
           float bmax[BQ];  // each row's max over this block
-          const int nv0 = std::min(nv, BKV);
-          att_scores_upto(nv0, qr, hd, kt + size_t(kbk) * KH * hd * BH, vscale,
+          att_scores_upto(nv, qr, hd, kt + size_t(kbk) * hd * BK, vscale,
                           add_bias ? kbias + key0 : nullptr, s, bmax);
-          if (nv > BKV) {
-            float bmax1[BQ];
-            att_scores_upto(nv - BKV, qr, hd, kt + (size_t(kbk) * KH + 1) * hd * BH, vscale,
-                            add_bias ? kbias + key0 + BH : nullptr, s + BH, bmax1);
-            for (int i = 0; i < BQ; i++) bmax[i] = std::max(bmax[i], bmax1[i]);
-          }
           for (int i = 0; i < BQ; i++) {
             if (pair_log) {
               V mx(-INFINITY);

@@ -113,10 +113,9 @@ struct Body {
 
   // 2^x for the softmax, which keeps its scores in base 2 (log2 e folded into the scale), for
   // x <= 0 or -inf (masked keys): Cephes' exp2f polynomial (degree 6 on [-1/2, 1/2], within
-  // 2 ulp) times 2^n put in the exponent bits; 0 below -125. Half the operations of exp(x):
+  // 2 ulp) times 2^n; 0 below -125. Half the operations of exp(x):
   // no Cody-Waite reduction, no product with log2 e.
   static V exp2_nonpos(V x) {
-    using VI = xsimd::batch<int32_t, A>;
     const V n = xsimd::nearbyint(x);
     const V f = x - n;  // in [-1/2, 1/2]
     V p = vfma(V(1.535336188319500e-4f), f, V(1.339887440266574e-3f));
@@ -125,8 +124,10 @@ struct Body {
     p = vfma(p, f, V(2.402264791363012e-1f));
     p = vfma(p, f, V(6.931472028550421e-1f));
     p = vfma(p, f, V(1.0f));
-    const VI e = xsimd::bitwise_cast<VI>(p) + (xsimd::to_int(n) << 23);
-    return xsimd::select(x < V(-125.0f), V(0.0f), xsimd::bitwise_cast<V>(e));
+    // 2^n: the bits (n + 127) << 23, made as the float (n + 127) * 2^23 (exact) and converted,
+    // with no integer shift (xsimd's NEON shift by a scalar can stay out of line, armv7).
+    const V pow2n = xsimd::bitwise_cast<V>(xsimd::to_int(vfma(n, V(8388608.0f), V(1065353216.0f))));
+    return xsimd::select(x < V(-125.0f), V(0.0f), p * pow2n);
   }
 
   // ---- GEMM micro-kernel: C[R][NR] (+)= A[R][kc] * Bp[kc][NR] ------------------------------
@@ -696,10 +697,14 @@ struct Body {
 
   // ---- attention --------------------------------------------------------------------------
 
-  static constexpr int BQ = Tr::ATT_BQ, BKV = Tr::ATT_BKV, BK = BKV * W, DC = Tr::ATT_DC;
+  // A key block is KH halves of BH keys: the scores of a half fit the registers (BQ x BKV
+  // vectors); the softmax bookkeeping and the P V loop run once per block of BK keys.
+  static constexpr int BQ = Tr::ATT_BQ, BKV = Tr::ATT_BKV, BH = BKV * W, KH = 2, BK = KH * BH,
+                       DC = Tr::ATT_DC;
 
-  // s[BQ][NV vectors] = (q rows . kt block ([hd][BK])) * scale + bias (null: none), and each
-  // row's max in mx, from the registers: NV < BKV for a last key block that holds fewer keys.
+  // s[BQ][NV vectors] (row stride BK) = (q rows . kt half ([hd][BH])) * scale + bias (null:
+  // none), and each row's max in mx, from the registers: NV < BKV for a last half that holds
+  // fewer keys.
   template <int NV>
   static void att_scores(const float* const* qr, int hd, const float* kt, V scale,
                          const float* bias, float* s, float* mx) {
@@ -708,7 +713,7 @@ struct Body {
       for (int v = 0; v < NV; v++) acc[i][v] = V(0.0f);
     for (int j = 0; j < hd; j++) {
       V kv[NV];
-      for (int v = 0; v < NV; v++) kv[v] = V::load_aligned(kt + j * BK + v * W);
+      for (int v = 0; v < NV; v++) kv[v] = V::load_aligned(kt + j * BH + v * W);
       for (int i = 0; i < BQ; i++) {
         const V qb(qr[i][j]);
         for (int v = 0; v < NV; v++) acc[i][v] = vfma(qb, kv[v], acc[i][v]);
@@ -813,13 +818,13 @@ struct Body {
       int cur = -1;
       const V vscale(a.scale * kLog2e), veps(a.pair_eps), vbeta(a.pair_beta * kLog2e), one(1.0f);
       auto query_block = [&](int h, int qb) __attribute__((always_inline)) {
-        if (h != cur) {  // K^T of this head, key blocks [hd][BK], padded keys zero
-          for (int kbk = 0; kbk < nkb; kbk++) {
-            float* dst = kt + size_t(kbk) * hd * BK;
-            const int key0 = kbk * BK, nkey = std::min(BK, nk - key0);
-            transpose(a.k + int64_t(key0) * a.ldk + h * hd, nkey, hd, a.ldk, dst, BK);
+        if (h != cur) {  // K^T of this head, halves [hd][BH], padded keys zero
+          for (int hb = 0; hb < nkb * KH; hb++) {
+            float* dst = kt + size_t(hb) * hd * BH;
+            const int key0 = hb * BH, nkey = std::max(0, std::min(BH, nk - key0));
+            if (nkey > 0) transpose(a.k + int64_t(key0) * a.ldk + h * hd, nkey, hd, a.ldk, dst, BH);
             for (int j = 0; j < hd; j++)
-              for (int kk = nkey; kk < BK; kk++) dst[j * BK + kk] = 0.0f;
+              for (int kk = nkey; kk < BH; kk++) dst[j * BH + kk] = 0.0f;
           }
           cur = h;
         }
@@ -839,8 +844,15 @@ struct Body {
           const int nkv = std::min(BK, nk - key0), nv = (nkv + W - 1) / W;  // keys, vectors
           const bool add_bias = a.key_bias || nkv != nv * W;
           float bmax[BQ];  // each row's max over this block
-          att_scores_upto(nv, qr, hd, kt + size_t(kbk) * hd * BK, vscale,
+          const int nv0 = std::min(nv, BKV);
+          att_scores_upto(nv0, qr, hd, kt + size_t(kbk) * KH * hd * BH, vscale,
                           add_bias ? kbias + key0 : nullptr, s, bmax);
+          if (nv > BKV) {
+            float bmax1[BQ];
+            att_scores_upto(nv - BKV, qr, hd, kt + (size_t(kbk) * KH + 1) * hd * BH, vscale,
+                            add_bias ? kbias + key0 + BH : nullptr, s + BH, bmax1);
+            for (int i = 0; i < BQ; i++) bmax[i] = std::max(bmax[i], bmax1[i]);
+          }
           for (int i = 0; i < BQ; i++) {
             if (pair_log) {
               V mx(-INFINITY);

@@ -127,27 +127,30 @@ struct StealRanges {
     std::atomic<uint64_t> v;  // front << 32 | back, items below 2^32
   };
   Range r[kMax];
+  // Teams above kMax threads: nothing is stored, and drain() runs the plain static split.
   void start(int t, int nt, int64_t n) {
+    if (nt > kMax) return;
     const uint64_t u0 = uint64_t(n * t / nt), u1 = uint64_t(n * (t + 1) / nt);
     r[t].v.store(u0 << 32 | u1, std::memory_order_relaxed);
   }
-  // f(lo, hi) for every run this thread takes; after start() and a barrier.
+  // f(lo, hi) for every run this thread takes; after start(n) and a barrier (n: the same).
   template <class F>
-  void drain(int t, int nt, int64_t batch, int64_t min_steal, F&& f) {
-    for (int64_t lo, hi; take(t, nt, batch, min_steal, &lo, &hi);) f(lo, hi);
-  }
-  // The whole protocol for n items: start, a barrier, drain. Teams above kMax threads take
-  // the plain static split instead.
-  template <class F>
-  void share(int t, int nt, int64_t n, int64_t batch, int64_t min_steal, F&& f) {
+  void drain(int t, int nt, int64_t n, int64_t batch, int64_t min_steal, F&& f) {
     if (nt > kMax) {
       const int64_t lo = n * t / nt, hi = n * (t + 1) / nt;
       if (lo < hi) f(lo, hi);
       return;
     }
-    start(t, nt, n);
+    for (int64_t lo, hi; take(t, nt, batch, min_steal, &lo, &hi);) f(lo, hi);
+  }
+  // The whole protocol for n items: start, a barrier (none for teams above kMax), drain.
+  template <class F>
+  void share(int t, int nt, int64_t n, int64_t batch, int64_t min_steal, F&& f) {
+    if (nt <= kMax) {
+      start(t, nt, n);
 #pragma omp barrier
-    drain(t, nt, batch, min_steal, f);
+    }
+    drain(t, nt, n, batch, min_steal, f);
   }
   bool take(int t, int nt, int64_t batch, int64_t min_steal, int64_t* lo, int64_t* hi) {
     uint64_t v = r[t].v.load(std::memory_order_relaxed);

@@ -305,7 +305,7 @@ struct Q8Gemm {
       // Enough panels: each thread has a contiguous range of them (all rows; the int8
       // convolution's neighbouring pixel panels share input rows) and takes from the back of
       // the others' when its own is done.
-      const bool shared = np >= int64_t(kMinUnitsPerThread) * nt && nt <= StealRanges::kMax;
+      const bool shared = np >= int64_t(kMinUnitsPerThread) * nt;
       // (start() before the quantizer's barrier, which then serves both, and drain() after.)
       if (shared) panels.start(t, nt, np);
       if (x) {  // rows in groups of 8 from the shared counter
@@ -351,7 +351,7 @@ struct Q8Gemm {
         }
       };
       if (shared) {
-        panels.drain(t, nt, 1, 1, [&](int64_t lo, int64_t hi) {
+        panels.drain(t, nt, np, 1, 1, [&](int64_t lo, int64_t hi) {
           for (int64_t p = lo; p < hi; p++) tiles(p * NR, std::min(N, p * NR + NR), 0, M);
         });
       } else {

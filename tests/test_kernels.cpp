@@ -519,6 +519,16 @@ TEST_CASE("work sharing: stolen ranges hand out every item once, owners front to
       for (int64_t i = a; i < b; i++) seen_big[size_t(i)]++;
     });
   for (int i = 0; i < 300; i++) CHECK_MESSAGE(seen_big[size_t(i)] == 1, "item " << i);
+  // start() then drain(), as the int8 GEMM calls them around its own barrier: the same split.
+  std::vector<int> seen_sd(300, 0);
+  for (int t = 0; t < big; t++) sr.start(t, big, 300);
+  for (int t = 0; t < big; t++)
+    sr.drain(t, big, 300, 4, 8, [&](int64_t a, int64_t b) {
+      CHECK(a == 300 * int64_t(t) / big);
+      CHECK(b == 300 * int64_t(t + 1) / big);
+      for (int64_t i = a; i < b; i++) seen_sd[size_t(i)]++;
+    });
+  for (int i = 0; i < 300; i++) CHECK_MESSAGE(seen_sd[size_t(i)] == 1, "item " << i);
 }
 
 namespace {

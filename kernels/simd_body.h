@@ -84,37 +84,17 @@ struct Body {
     p = vfma(p, t, V(1.421413741f));
     p = vfma(p, t, V(-0.284496736f));
     p = vfma(p, t, V(0.254829592f));
-    const V q = p * t * exp_nonpos(-(z * z));  // erfc(z)
+    const V q = p * t * exp2_nonpos(z * z * V(-1.44269504088896341f));  // erfc(z): exp(-z^2) in base 2
     const V erf_abs = one - q;
     const V erf = xsimd::select(v < V(0.0f), -erf_abs, erf_abs);
     return half * v * (one + erf);
   }
 
-  // exp(x) for the softmax, where x <= 0 (x - running max; -inf for masked keys): Cephes'
-  // expf (Cody-Waite reduction, degree-6 polynomial, within 2 ulp) without the overflow and
-  // NaN handling xsimd::exp carries, which the softmax never needs; 0 below -87.3.
-  static V exp_nonpos(V x) {
-    using VI = xsimd::batch<int32_t, A>;
-    const V lo(-87.33654f);
-    const auto under = x < lo;
-    x = xsimd::max(x, lo);
-    const V fx = xsimd::nearbyint(x * V(1.44269504088896341f));
-    x = vfma(fx, V(-0.693359375f), x);
-    x = vfma(fx, V(2.12194440e-4f), x);
-    V p = vfma(V(1.9875691500e-4f), x, V(1.3981999507e-3f));
-    p = vfma(p, x, V(8.3334519073e-3f));
-    p = vfma(p, x, V(4.1665795894e-2f));
-    p = vfma(p, x, V(1.6666665459e-1f));
-    p = vfma(p, x, V(5.0000001201e-1f));
-    p = vfma(p, x * x, x + V(1.0f));
-    const VI e = (xsimd::to_int(fx) + VI(127)) << 23;
-    return xsimd::select(under, V(0.0f), p * xsimd::bitwise_cast<V>(e));
-  }
-
-  // 2^x for the softmax, which keeps its scores in base 2 (log2 e folded into the scale), for
-  // x <= 0 or -inf (masked keys): Cephes' exp2f polynomial (degree 6 on [-1/2, 1/2], within
-  // 2 ulp) times 2^n; 0 below -125. Half the operations of exp(x):
-  // no Cody-Waite reduction, no product with log2 e.
+  // 2^x for x <= 0 or -inf (masked keys): the kernels' one vector exponential. The softmax
+  // keeps its scores in base 2 (log2 e folded into the scale), GELU's erfc passes
+  // -z^2 log2 e. Cephes' exp2f polynomial (degree 6 on [-1/2, 1/2], within 2 ulp) times 2^n,
+  // without the overflow and NaN handling xsimd::exp carries; 0 below -125. Half the
+  // operations of a Cody-Waite exp(x).
   static V exp2_nonpos(V x) {
     const V n = xsimd::nearbyint(x);
     const V f = x - n;  // in [-1/2, 1/2]

@@ -58,3 +58,6 @@ set_tests_properties(test_shapes PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
 mut3r_test(test_outputs test_outputs.cpp)
 set_tests_properties(test_outputs PROPERTIES FIXTURES_REQUIRED golden_gguf)
+
+mut3r_test(test_bad_input test_bad_input.cpp)
+set_tests_properties(test_bad_input PROPERTIES FIXTURES_REQUIRED golden_gguf)

@@ -4,7 +4,8 @@
 # aarch64 on a CPU with the dot-product extension (-cpu max: neon-dotprod) and on one without
 # (cortex-a57: neon), armv7 on cortex-a15 (NEON + VFPv4). Under qemu only the tests the
 # kernels decide run: test_kernels (every variant inside), test_golden, test_gating and
-# test_quantized (the f16 and Q8_0 conversions through the engine).
+# test_quantized (the f16 and Q8_0 conversions through the engine), each once per variant, and
+# once per architecture test_bad_input (corrupt model files; 32-bit sizes on armv7).
 #
 # Packages it needs (Debian):
 #   g++-aarch64-linux-gnu g++-arm-linux-gnueabihf qemu-user
@@ -87,7 +88,8 @@ cross() {
   stamp "$dir: configure + build ($toolchain)"
   cmake -S . -B "$dir" -DCMAKE_TOOLCHAIN_FILE="toolchains/$toolchain.cmake" \
         -DCMAKE_BUILD_TYPE=Release -DMUT3R_BUILD_BENCH=OFF >/dev/null
-  cmake --build "$dir" -j"$JOBS" --target test_kernels test_golden test_gating test_quantized >/dev/null
+  cmake --build "$dir" -j"$JOBS" --target test_kernels test_golden test_gating test_quantized \
+        test_bad_input >/dev/null
   check_isa_objects "$dir" "$toolchain-nm"
   mkdir -p "$dir/tests/out"
   cmake -DCONVERT="$CONVERT" -DDATA="$ROOT/tests/data" -DOUT="$dir/tests/out" \
@@ -105,6 +107,9 @@ cross() {
         --output-on-failure
     done
   done
+  # Corrupt model files once per architecture (32-bit size_t on armv7), not per variant.
+  stamp "$dir: qemu cpu ${1%%:*}, corrupt model files"
+  QEMU_CPU="${1%%:*}" ctest --test-dir "$dir" -R '^test_bad_input$' -FS golden_gguf --output-on-failure
 }
 
 if want aarch64; then

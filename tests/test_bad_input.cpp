@@ -1,0 +1,148 @@
+// Corrupt model blobs: every way of breaking a GGUF header that a sweep can reach gives an
+// error status with a message, or a model that loads and runs a frame; never a crash or a hang,
+// and no read past the blob's end (it sits against an inaccessible page).
+// Also built for aarch64 and armv7 and run under qemu (tools/cross-test.sh), where size_t is
+// 32 bits on armv7 and sizes read from the file overflow it.
+#include <doctest/doctest.h>
+
+#include <sys/mman.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <fstream>
+#include <iterator>
+#include <string>
+#include <vector>
+
+#include "gguf.h"
+#include "mut3r/mut3r.h"
+
+using mut3r::Status;
+
+namespace {
+
+std::vector<uint8_t> read_bytes(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  return std::vector<uint8_t>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+}
+
+// Where the tensor data starts and ends in a valid GGUF blob.
+void data_bounds(const std::vector<uint8_t>& b, size_t* begin, size_t* end) {
+  mut3r::GgufFile f;
+  std::string err;
+  REQUIRE_MESSAGE(f.open_memory(b.data(), b.size(), &err) == Status::ok, err);
+  *begin = b.size();
+  *end = 0;
+  for (const mut3r::GgufTensor& t : f.tensors()) {
+    const size_t off = size_t(static_cast<const uint8_t*>(t.data) - b.data());
+    *begin = std::min(*begin, off);
+    *end = std::max(*end, off + t.nbytes);
+  }
+  REQUIRE(*begin < *end);
+}
+
+// A blob that ends (to within 64 bytes, keeping its start aligned) at an inaccessible page, so
+// that reading past its end crashes the test instead of reading whatever memory follows.
+class GuardedBlob {
+ public:
+  explicit GuardedBlob(size_t capacity) {
+    const size_t page = size_t(sysconf(_SC_PAGESIZE));
+    len_ = (capacity + 64 + page - 1) / page * page + page;
+    void* m = mmap(nullptr, len_, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    REQUIRE(m != MAP_FAILED);
+    map_ = static_cast<uint8_t*>(m);
+    guard_ = map_ + len_ - page;
+    REQUIRE(mprotect(guard_, page, PROT_NONE) == 0);
+  }
+  ~GuardedBlob() { munmap(map_, len_); }
+  GuardedBlob(const GuardedBlob&) = delete;
+  GuardedBlob& operator=(const GuardedBlob&) = delete;
+  // The first n bytes of src, placed against the guard page.
+  uint8_t* place(const uint8_t* src, size_t n) {
+    uint8_t* p = guard_ - (n + 63) / 64 * 64;
+    std::memcpy(p, src, n);
+    return p;
+  }
+
+ private:
+  uint8_t* map_ = nullptr;
+  uint8_t* guard_ = nullptr;
+  size_t len_ = 0;
+};
+
+struct Outcome {
+  int loaded = 0, ran = 0, rejected = 0;
+};
+
+// Loads the blob; a model that loads gets a stream and one frame (at the smallest input, one
+// thread) if `run`. Anything but a clean outcome fails the test (or crashes it).
+void load_and_run(const uint8_t* blob, size_t size, Outcome* o, bool run = true) {
+  mut3r::Model m;
+  std::string err;
+  const Status s = m.load_memory(blob, size, &err);
+  if (s != Status::ok) {
+    CHECK((s == Status::format_error || s == Status::model_mismatch || s == Status::unsupported));
+    CHECK(!err.empty());
+    o->rejected++;
+    return;
+  }
+  o->loaded++;
+  if (!run) return;
+  mut3r::StreamOptions opt;
+  opt.width = opt.height = 2 * m.config().patch_size;
+  opt.threads = 1;
+  mut3r::Stream st;
+  if (st.create(m, opt, &err) != Status::ok) {
+    CHECK(!err.empty());
+    return;
+  }
+  std::vector<float> img(size_t(3) * opt.width * opt.height, 0.25f);
+  mut3r::FrameOutputs out;
+  if (st.step(img.data(), &out, &err) == Status::ok) o->ran++;
+}
+
+void sweep_header(const std::string& name) {
+  CAPTURE(name);
+  const std::vector<uint8_t> b = read_bytes(std::string(MUT3R_TEST_OUT) + "/" + name + ".gguf");
+  REQUIRE(b.size() > 4096);
+  size_t data_begin = 0, data_end = 0;
+  data_bounds(b, &data_begin, &data_end);
+
+  // Every byte of the fixed header and the key-value section (within the first 2 KiB on these
+  // models: counts, string lengths, types, the config values), then every 23rd byte of the
+  // tensor table (names, ranks, dims, types, offsets), each set to ~b, b + 1 and 0. Most of
+  // the changes that still load are in text (the constructor string, names): one in 16 of
+  // those runs a frame, every one in the tensor table does (e.g. f32 data read as f16).
+  Outcome o;
+  GuardedBlob guarded(b.size());
+  uint8_t* c = guarded.place(b.data(), b.size());
+  for (size_t i = 0; i < data_begin; i += i < 2048 ? 1 : 23) {
+    CAPTURE(i);
+    for (const uint8_t v : {uint8_t(~b[i]), uint8_t(b[i] + 1), uint8_t(0)}) {
+      if (v == b[i]) continue;
+      c[i] = v;
+      load_and_run(c, b.size(), &o, i >= 2048 || o.loaded % 16 == 0);
+      c[i] = b[i];
+    }
+  }
+  MESSAGE(name << ": " << o.rejected << " rejected, " << o.loaded << " loaded, " << o.ran << " ran");
+  CHECK(o.rejected > 3 * o.loaded);  // most header bytes matter
+  CHECK(o.ran > 0);                  // the changes that keep a valid model run
+
+  // Cut short anywhere before the end of the last tensor's data: never loads.
+  Outcome t;
+  for (size_t n = 0; n < data_end; n += n < 256 ? 1 : n < data_begin ? 61 : 65537)
+    load_and_run(guarded.place(b.data(), n), n, &t, false);
+  for (size_t k = 1; k <= 64; k++) load_and_run(guarded.place(b.data(), data_end - k), data_end - k, &t, false);
+  CHECK(t.loaded == 0);
+  CHECK(t.rejected > 300);
+}
+
+}  // namespace
+
+TEST_CASE("GGUF blobs with a changed header byte: an error with a message, or a model that runs") {
+  sweep_header("tiny-linear");
+  sweep_header("tiny-dpt-q8_0");
+}

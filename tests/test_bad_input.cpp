@@ -5,12 +5,8 @@
 // 32 bits on armv7 and sizes read from the file overflow it.
 #include <doctest/doctest.h>
 
-#include <sys/mman.h>
-#include <unistd.h>
-
 #include <algorithm>
 #include <cstdint>
-#include <cstring>
 #include <fstream>
 #include <iterator>
 #include <string>
@@ -18,6 +14,7 @@
 
 #include "gguf.h"
 #include "mut3r/mut3r.h"
+#include "test_util.h"
 
 using mut3r::Status;
 
@@ -42,35 +39,6 @@ void data_bounds(const std::vector<uint8_t>& b, size_t* begin, size_t* end) {
   }
   REQUIRE(*begin < *end);
 }
-
-// A blob that ends (to within 64 bytes, keeping its start aligned) at an inaccessible page, so
-// that reading past its end crashes the test instead of reading whatever memory follows.
-class GuardedBlob {
- public:
-  explicit GuardedBlob(size_t capacity) {
-    const size_t page = size_t(sysconf(_SC_PAGESIZE));
-    len_ = (capacity + 64 + page - 1) / page * page + page;
-    void* m = mmap(nullptr, len_, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
-    REQUIRE(m != MAP_FAILED);
-    map_ = static_cast<uint8_t*>(m);
-    guard_ = map_ + len_ - page;
-    REQUIRE(mprotect(guard_, page, PROT_NONE) == 0);
-  }
-  ~GuardedBlob() { munmap(map_, len_); }
-  GuardedBlob(const GuardedBlob&) = delete;
-  GuardedBlob& operator=(const GuardedBlob&) = delete;
-  // The first n bytes of src, placed against the guard page.
-  uint8_t* place(const uint8_t* src, size_t n) {
-    uint8_t* p = guard_ - (n + 63) / 64 * 64;
-    std::memcpy(p, src, n);
-    return p;
-  }
-
- private:
-  uint8_t* map_ = nullptr;
-  uint8_t* guard_ = nullptr;
-  size_t len_ = 0;
-};
 
 struct Outcome {
   int loaded = 0, ran = 0, rejected = 0;
@@ -116,7 +84,7 @@ void sweep_header(const std::string& name) {
   // the changes that still load are in text (the constructor string, names): one in 16 of
   // those runs a frame, every one in the tensor table does (e.g. f32 data read as f16).
   Outcome o;
-  GuardedBlob guarded(b.size());
+  test::GuardedBlob guarded(b.size());
   uint8_t* c = guarded.place(b.data(), b.size());
   for (size_t i = 0; i < data_begin; i += i < 2048 ? 1 : 23) {
     CAPTURE(i);

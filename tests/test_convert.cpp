@@ -548,19 +548,20 @@ TEST_CASE("synthetic checkpoint: prefix, module., strides, offsets, f16/bf16/f64
   CHECK(contains(err, "storage"));
   CHECK(ck.f32_bytes(bad) == nullptr);
 
-  // Every truncation and every single-byte corruption fails cleanly or parses.
+  // Every truncation and every single-byte corruption fails cleanly or parses, and never reads
+  // past the end (the bytes end at an inaccessible page).
+  test::GuardedBlob guarded(bytes.size());
   for (size_t n = 0; n < bytes.size(); ++n) {
-    std::vector<uint8_t> cut(bytes.begin(), bytes.begin() + long(n));
     PthCheckpoint x;
-    CHECK(open_bytes(cut, &x, &err) != Status::ok);
+    CHECK(x.open_memory(guarded.place(bytes.data(), n, 1), n, &err) != Status::ok);
   }
   for (size_t k = 0; k < bytes.size(); ++k) {
     for (uint8_t val : {uint8_t(0x00), uint8_t(0xff), uint8_t(bytes[k] ^ 0x01)}) {
-      std::vector<uint8_t> bad_bytes = bytes;
+      uint8_t* bad_bytes = guarded.place(bytes.data(), bytes.size(), 1);
       bad_bytes[k] = val;
       PthCheckpoint x;
       std::string e2;
-      if (open_bytes(bad_bytes, &x, &e2) == Status::ok) {
+      if (x.open_memory(bad_bytes, bytes.size(), &e2) == Status::ok) {
         for (const PthTensor& t : x.tensors) {
           std::vector<float> out;
           (void)x.to_f32(t, &out, &e2);

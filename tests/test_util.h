@@ -1,11 +1,15 @@
-// Shared helpers for the tests: golden file access and tensor comparisons.
+// Shared helpers for the tests: golden file access, tensor comparisons, guarded blobs.
 #pragma once
 
 #include <doctest/doctest.h>
+#include <sys/mman.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <cstdio>
+#include <cstring>
 #include <string>
 #include <vector>
 
@@ -13,6 +17,36 @@
 #include "mut3r/model_config.h"
 
 namespace test {
+
+// A blob that ends at an inaccessible page (to within `align` bytes, keeping its start aligned),
+// so that reading past its end crashes the test instead of reading whatever memory follows.
+class GuardedBlob {
+ public:
+  explicit GuardedBlob(size_t capacity) : capacity_(capacity) {
+    const size_t page = size_t(sysconf(_SC_PAGESIZE));
+    len_ = (capacity + 64 + page - 1) / page * page + page;
+    void* m = mmap(nullptr, len_, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    REQUIRE(m != MAP_FAILED);
+    map_ = static_cast<uint8_t*>(m);
+    guard_ = map_ + len_ - page;
+    REQUIRE(mprotect(guard_, page, PROT_NONE) == 0);
+  }
+  ~GuardedBlob() { munmap(map_, len_); }
+  GuardedBlob(const GuardedBlob&) = delete;
+  GuardedBlob& operator=(const GuardedBlob&) = delete;
+  // The first n bytes of src (n <= capacity), placed against the guard page.
+  uint8_t* place(const uint8_t* src, size_t n, size_t align = 64) {
+    REQUIRE(n <= capacity_);
+    uint8_t* p = guard_ - (n + align - 1) / align * align;
+    std::memcpy(p, src, n);
+    return p;
+  }
+
+ private:
+  uint8_t* map_ = nullptr;
+  uint8_t* guard_ = nullptr;
+  size_t len_ = 0, capacity_ = 0;
+};
 
 inline std::string data_dir() { return MUT3R_TEST_DATA; }
 inline std::string out_dir() { return MUT3R_TEST_OUT; }

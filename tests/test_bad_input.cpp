@@ -1,6 +1,6 @@
 // Corrupt model blobs: every way of breaking a GGUF header that a sweep can reach gives an
-// error status with a message, or a model that loads and runs a frame; never a crash or a hang,
-// and no read past the blob's end (it sits against an inaccessible page).
+// error status with a message, or a model that loads and runs a frame; never a crash, and no
+// read past the blob's end (it sits against an inaccessible page).
 // Also built for aarch64 and armv7 and run under qemu (tools/cross-test.sh), where size_t is
 // 32 bits on armv7 and sizes read from the file overflow it.
 #include <doctest/doctest.h>
@@ -25,11 +25,17 @@ std::vector<uint8_t> read_bytes(const std::string& path) {
   return std::vector<uint8_t>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
 }
 
-// Where the tensor data starts and ends in a valid GGUF blob.
-void data_bounds(const std::vector<uint8_t>& b, size_t* begin, size_t* end) {
+// Where the tensor table starts (the end of the key-value section: the first tensor's name,
+// after its length) and where the tensor data starts and ends, in a valid GGUF blob.
+void layout(const std::vector<uint8_t>& b, size_t* table, size_t* begin, size_t* end) {
   mut3r::GgufFile f;
   std::string err;
   REQUIRE_MESSAGE(f.open_memory(b.data(), b.size(), &err) == Status::ok, err);
+  REQUIRE(!f.tensors().empty());
+  const std::string& first = f.tensors().front().name;
+  const auto at = std::search(b.begin() + 24, b.end(), first.begin(), first.end());
+  REQUIRE(at != b.end());
+  *table = size_t(at - b.begin()) - 8;
   *begin = b.size();
   *end = 0;
   for (const mut3r::GgufTensor& t : f.tensors()) {
@@ -44,7 +50,7 @@ struct Outcome {
   int loaded = 0, ran = 0, rejected = 0;
 };
 
-// Loads the blob; a model that loads gets a stream and one frame (at the smallest input, one
+// Loads the blob; a model that loads gets a stream and one frame (a 2 x 2 patch input, one
 // thread) if `run`. Anything but a clean outcome fails the test (or crashes it).
 void load_and_run(const uint8_t* blob, size_t size, Outcome* o, bool run = true) {
   mut3r::Model m;
@@ -75,23 +81,25 @@ void sweep_header(const std::string& name) {
   CAPTURE(name);
   const std::vector<uint8_t> b = read_bytes(std::string(MUT3R_TEST_OUT) + "/" + name + ".gguf");
   REQUIRE(b.size() > 4096);
-  size_t data_begin = 0, data_end = 0;
-  data_bounds(b, &data_begin, &data_end);
+  size_t table = 0, data_begin = 0, data_end = 0;
+  layout(b, &table, &data_begin, &data_end);
+  REQUIRE(table < data_begin);
 
-  // Every byte of the fixed header and the key-value section (within the first 2 KiB on these
-  // models: counts, string lengths, types, the config values), then every 23rd byte of the
-  // tensor table (names, ranks, dims, types, offsets), each set to ~b, b + 1 and 0. Most of
-  // the changes that still load are in text (the constructor string, names): one in 16 of
-  // those runs a frame, every one in the tensor table does (e.g. f32 data read as f16).
+  // Every byte of the fixed header and the key-value section (counts, string lengths, types,
+  // the config values) and of the first tensor's entry, then every 23rd byte of the rest of
+  // the tensor table (names, ranks, dims, types, offsets), each set to ~b, b + 1 and 0. Most
+  // of the changes that still load are in text (the constructor string, names): one in 16 of
+  // those runs a frame; every one in the tensor table does (e.g. f32 data read as f16).
   Outcome o;
   test::GuardedBlob guarded(b.size());
   uint8_t* c = guarded.place(b.data(), b.size());
-  for (size_t i = 0; i < data_begin; i += i < 2048 ? 1 : 23) {
+  const size_t every_byte = table + 64;
+  for (size_t i = 0; i < data_begin; i += i < every_byte ? 1 : 23) {
     CAPTURE(i);
     for (const uint8_t v : {uint8_t(~b[i]), uint8_t(b[i] + 1), uint8_t(0)}) {
       if (v == b[i]) continue;
       c[i] = v;
-      load_and_run(c, b.size(), &o, i >= 2048 || o.loaded % 16 == 0);
+      load_and_run(c, b.size(), &o, i >= table || o.loaded % 16 == 0);
       c[i] = b[i];
     }
   }

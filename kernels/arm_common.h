@@ -124,6 +124,19 @@ struct Q8NeonCommon {
       amax[b] = vget_lane_f32(m2, 0);
     }
   }
+  // One-row products (Q8Gemm::gemv), one block at a time: acc += per lane the dot products of
+  // 8 activation bytes a and 8 weight bytes w[0] (widening multiplies), times the block's
+  // scale s[0].
+  static constexpr int GV_BLOCKS = 1;
+  static VF gv_dot(VF acc, const int8_t* a, const BlockQ8_0* w, const float* s) {
+    int32x4_t sum = vdupq_n_s32(0);
+    for (int h = 0; h < 2; h++) {
+      const int8x16_t av = vld1q_s8(a + 16 * h), wv = vld1q_s8(w[0].qs + 16 * h);
+      sum = vpadalq_s16(sum, vmull_s8(vget_low_s8(av), vget_low_s8(wv)));
+      sum = vpadalq_s16(sum, vmull_s8(vget_high_s8(av), vget_high_s8(wv)));
+    }
+    return vfmaq_f32(acc, vcvtq_f32_s32(sum), vdupq_n_f32(s[0]));
+  }
   static void quantize_blocks(const float* x, int nb, const float* inv, int8_t* q) {
     const float32x4_t half = vdupq_n_f32(0.5f), zero = vdupq_n_f32(0.0f);
     for (int b = 0; b < nb; b++) {
@@ -155,6 +168,12 @@ struct Q8NeonDot : Q8NeonCommon {
     return vdotq_s32(acc, vreinterpretq_s8_s32(b), vreinterpretq_s8_s32(a));
   }
   static float32x4_t tofloat(VI s) { return vcvtq_f32_s32(s); }
+  // One-row products with SDOT (see Q8NeonCommon::gv_dot).
+  static VF gv_dot(VF acc, const int8_t* a, const BlockQ8_0* w, const float* s) {
+    int32x4_t sum = vdotq_s32(vdupq_n_s32(0), vld1q_s8(a), vld1q_s8(w[0].qs));
+    sum = vdotq_s32(sum, vld1q_s8(a + 16), vld1q_s8(w[0].qs + 16));
+    return vfmaq_f32(acc, vcvtq_f32_s32(sum), vdupq_n_f32(s[0]));
+  }
 };
 #endif
 

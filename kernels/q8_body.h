@@ -16,6 +16,9 @@
 //   quantize_blocks(x, nb, inv, q)      blocks to int8 with inv = 1 / d (q + 128 if OFFSET)
 //   TG, transpose_groups(src[TG], ...)  TG columns of a block into the panel, see pack()
 //   zero(), load(p), bcast(p), prep(a), dot(acc, prepped, b), tofloat(acc), ...
+//   GV_BLOCKS, gv_dot(acc, a, w, s)     gemv(): GV_BLOCKS blocks of one activation row (a, as
+//                                       quantized) and of one weight row (w[i].qs) into acc's
+//                                       lanes, each block's lanes times its scale s[i]
 //
 // Included by an isa_*.cpp after simd_body.h; internal linkage like the f32 body.
 #pragma once
@@ -218,8 +221,61 @@ struct Q8Gemm {
   static void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                      float* y, int64_t ldy, Epilogue ep, void* scratch) {
     if (W.cols % kQ8Block != 0) return linear_generic(x, M, ldx, W, bias, y, ldy, ep, scratch);
+    if (M == 1) return gemv(x, q8_act_view(scratch, 1, W.cols), W, bias, ep, y);
     run(x, M, ldx, q8_act_view(scratch, M, W.cols), q8_rows_of(W), Epi::of_linear(bias, ep),
         ep == Epilogue::residual, y, ldy);
+  }
+
+  // M = 1 (the pose retriever's token): dot products straight from the Q8_0 weight rows,
+  // read once, instead of panels, whose packing costs several times the products of one row
+  // (from two rows on, the panels' reuse wins again). The same quantizer; the sums are kept per
+  // lane (4 bytes) in float and added at the end, so they may differ from the GEMM's by
+  // rounding.
+  static void gemv(const float* x, const Q8Act& qa, const Matrix& W, const float* bias,
+                   Epilogue ep, float* y) {
+    const int64_t N = W.rows, nbk = W.cols / kQ8Block;
+    quantize_row(x, nbk, qa.q, qa.d);
+    const Epi e = Epi::of_linear(bias, ep);
+    const BlockQ8_0* w = static_cast<const BlockQ8_0*>(W.data);
+    constexpr int G = P::GV_BLOCKS, CH = 64;  // blocks per gv_dot; blocks whose scales convert together
+    static_assert(CH % G == 0 && CH % 16 == 0, "chunks of whole gv_dot steps and cvt_f16 runs");
+#pragma omp parallel num_threads(threads_for(double(N) * W.cols / 4))
+    {
+      int64_t lo, hi;
+      split_range(N, team_id(), team_size(), 1, &lo, &hi);
+      alignas(64) uint16_t dh[CH];
+      alignas(64) float dw[CH], sc[CH];
+      for (int64_t n = lo; n < hi; n++) {
+        const BlockQ8_0* wr = w + n * nbk;
+        VF acc = P::zerof();
+        for (int64_t c0 = 0; c0 < nbk; c0 += CH) {
+          const int nc = int(std::min<int64_t>(CH, nbk - c0)), ncv = (nc + 15) / 16 * 16;
+          const int nfull = nc / G * G;  // whole gv_dot steps; then a short one if nc is odd
+          for (int i = 0; i < ncv; i++) dh[i] = i < nc ? wr[c0 + i].d : uint16_t(0);
+          P::cvt_f16(dh, ncv, dw);
+          const float* da = qa.d + c0;
+          for (int i = 0; i < nc; i++) sc[i] = dw[i] * da[i];
+          const int8_t* a = qa.q + c0 * kQ8Block;
+          for (int i = 0; i < nfull; i += G) acc = P::gv_dot(acc, a + i * kQ8Block, wr + c0 + i, sc + i);
+          if (nfull < nc) {  // the last blocks, with zero weights and scales after them
+            BlockQ8_0 tw[G] = {};
+            alignas(64) int8_t ta[G * kQ8Block] = {};
+            float ts[G] = {};
+            for (int g = 0; g < nc - nfull; g++) {
+              tw[g] = wr[c0 + nfull + g];
+              ts[g] = sc[nfull + g];
+            }
+            std::memcpy(ta, a + nfull * kQ8Block, size_t(nc - nfull) * kQ8Block);
+            acc = P::gv_dot(acc, ta, tw, ts);
+          }
+        }
+        alignas(64) float lanes[L];
+        P::storef(lanes, acc);
+        float v = 0.0f;
+        for (int l = 0; l < L; l++) v += lanes[l];
+        y[n] = e.apply(ep == Epilogue::residual ? y[n] + v : v, 0, n);
+      }
+    }
   }
 
   // The pieces the convolution uses (IsaTable::q8_quantize_planes, q8_act_from_blocks,

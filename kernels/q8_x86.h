@@ -63,6 +63,19 @@ struct Q8Avx512Vnni {
       s = _mm256_dpbusd_epi32(s, ones, _mm256_load_si256(reinterpret_cast<const __m256i*>(dst + g * ldd)));
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(colsum), _mm256_slli_epi32(_mm256_sub_epi32(_mm256_setzero_si256(), s), 7));
   }
+  // One-row products (Q8Gemm::gemv), two blocks at a time: acc += per lane (8 of each block)
+  // the 4-byte dot products of the activation bytes (q + 128) a and the weights w[i], less
+  // 128 times the weights' sum, times the block's scale s[i].
+  static constexpr int GV_BLOCKS = 2;
+  static VF gv_dot(VF acc, const int8_t* a, const BlockQ8_0* w, const float* s) {
+    const __m512i wv = _mm512_inserti64x4(
+        _mm512_castsi256_si512(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(w[0].qs))),
+        _mm256_loadu_si256(reinterpret_cast<const __m256i*>(w[1].qs)), 1);
+    const __m512i su = _mm512_dpbusd_epi32(_mm512_setzero_si512(), _mm512_loadu_si512(a), wv);
+    const __m512i sw = _mm512_dpbusd_epi32(_mm512_setzero_si512(), _mm512_set1_epi8(1), wv);
+    const __m512 sc = _mm512_mask_blend_ps(__mmask16(0xFF00), _mm512_set1_ps(s[0]), _mm512_set1_ps(s[1]));
+    return _mm512_fmadd_ps(_mm512_cvtepi32_ps(_mm512_sub_epi32(su, _mm512_slli_epi32(sw, 7))), sc, acc);
+  }
   // max |x| of 16 blocks of 32 floats (the first n; the rest read as 0), reduced together:
   // four levels of shuffles for the 16 instead of a full horizontal reduction each.
   static __m512 absmax16(const float* x, int n) {
@@ -183,6 +196,14 @@ struct Q8AvxVnni : Q8Avx2Common {
   }
   static void block_absmax(const float* x, int nb, float* amax) { q8_block_absmax_avx2(x, nb, amax); }
   static void quantize_blocks(const float* x, int nb, const float* inv, int8_t* q) { q8_quantize_blocks_avx2<true>(x, nb, inv, q); }
+  // One-row products, one block at a time (see Q8Avx512Vnni::gv_dot).
+  static constexpr int GV_BLOCKS = 1;
+  static VF gv_dot(VF acc, const int8_t* a, const BlockQ8_0* w, const float* s) {
+    const __m256i wv = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(w[0].qs));
+    const __m256i su = _mm256_dpbusd_avx_epi32(_mm256_setzero_si256(), _mm256_loadu_si256(reinterpret_cast<const __m256i*>(a)), wv);
+    const __m256i sw = _mm256_dpbusd_avx_epi32(_mm256_setzero_si256(), _mm256_set1_epi8(1), wv);
+    return _mm256_fmadd_ps(_mm256_cvtepi32_ps(_mm256_sub_epi32(su, _mm256_slli_epi32(sw, 7))), _mm256_set1_ps(s[0]), acc);
+  }
 };
 #endif
 
@@ -203,6 +224,15 @@ struct Q8Avx2Madd : Q8Avx2Common {
   }
   static void block_absmax(const float* x, int nb, float* amax) { q8_block_absmax_avx2(x, nb, amax); }
   static void quantize_blocks(const float* x, int nb, const float* inv, int8_t* q) { q8_quantize_blocks_avx2<false>(x, nb, inv, q); }
+  // One-row products, one block at a time: acc += per lane the dot products of 4 activation
+  // bytes a and 4 weight bytes w[0] (the sign trick, as dot()), times the block's scale s[0].
+  static constexpr int GV_BLOCKS = 1;
+  static VF gv_dot(VF acc, const int8_t* a, const BlockQ8_0* w, const float* s) {
+    const __m256i av = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(a));
+    const __m256i wv = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(w[0].qs));
+    const __m256i p = _mm256_maddubs_epi16(_mm256_abs_epi8(av), _mm256_sign_epi8(wv, av));
+    return _mm256_fmadd_ps(_mm256_cvtepi32_ps(_mm256_madd_epi16(p, _mm256_set1_epi16(1))), _mm256_set1_ps(s[0]), acc);
+  }
 };
 #endif
 

@@ -365,7 +365,7 @@ TEST_CASE("linear: Q8_0 int8 path gives the same bits on any thread count, every
   // Every output comes from one tile whatever the split of columns and rows over threads.
   struct S { int M, K, N; };
   for_each_isa([&] {
-    for (S s : {S{37, 4160, 81}, S{200, 256, 48}, S{5, 96, 1000}}) {
+    for (S s : {S{37, 4160, 81}, S{200, 256, 48}, S{5, 96, 1000}, S{1, 2080, 301}}) {
       CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
       const auto x = randn(size_t(s.M) * s.K, 31u + s.N);
       auto w = randn(size_t(s.N) * s.K, 32u + s.N);
@@ -391,8 +391,11 @@ TEST_CASE("linear: Q8_0 int8 path gives the same bits on any thread count, every
 TEST_CASE("linear: Q8_0 weights on random activations, with and without scratch, every variant") {
   struct S { int M, K, N; };
   for_each_isa([&] {
-    // K = 4160: more than one K block on every variant (the partial sums go through y).
-    for (S s : {S{1, 64, 5}, S{4, 96, 17}, S{7, 1088, 33}, S{33, 256, 65}, S{9, 4160, 40}}) {
+    // K = 4160: more than one K block on every variant (the partial sums go through y). M = 1
+    // takes the one-row path: an odd block count (a short last step on two-block variants),
+    // more than one chunk of 64 scales (65 and 130 blocks).
+    for (S s : {S{1, 64, 5}, S{4, 96, 17}, S{7, 1088, 33}, S{33, 256, 65}, S{9, 4160, 40},
+                S{1, 2080, 9}, S{1, 4160, 70}, S{1, 96, 3}}) {
       CAPTURE(s.M); CAPTURE(s.K); CAPTURE(s.N);
       const int ldx = s.K + 8;
       const auto x = randn(size_t(s.M) * ldx, 21u + s.M);

@@ -5,7 +5,9 @@
 # (cortex-a57: neon), armv7 on cortex-a15 (NEON + VFPv4). Under qemu only the tests the
 # kernels decide run: test_kernels (every variant inside), test_golden, test_gating and
 # test_quantized (the f16 and Q8_0 conversions through the engine), each once per variant, and
-# once per architecture test_bad_input (corrupt model files; 32-bit sizes on armv7).
+# once per architecture test_bad_input (corrupt model files; 32-bit sizes on armv7). The x86-64
+# build's test_kernels and test_quantized also run under qemu-x86_64 -cpu Haswell, for the
+# int8 path of CPUs without VNNI.
 #
 # Packages it needs (Debian):
 #   g++-aarch64-linux-gnu g++-arm-linux-gnueabihf qemu-user
@@ -77,6 +79,14 @@ if want native; then
   for isa in ${isas//,/ }; do
     stamp "x86-64: MUT3R_ISA=$isa"
     MUT3R_ISA="$isa" ctest --test-dir "$NATIVE_BUILD" -R "$NATIVE_TESTS" --output-on-failure
+  done
+  # The avx2 variant's int8 path for CPUs without VNNI (vpmaddubsw: Haswell to Zen 3) runs
+  # only where AVX-VNNI is absent, so it is also run under qemu-x86_64 emulating a Haswell.
+  command -v qemu-x86_64 >/dev/null || { echo "cross-test: qemu-x86_64 not found (package qemu-user)" >&2; exit 1; }
+  for t in test_kernels test_quantized; do
+    stamp "x86-64 under qemu -cpu Haswell (int8 path without VNNI): $t"
+    OMP_WAIT_POLICY=PASSIVE MUT3R_ISA=avx2 qemu-x86_64 -cpu Haswell "$NATIVE_BUILD/tests/$t" \
+      2> >(grep -v "TCG doesn't support" >&2)
   done
 fi
 

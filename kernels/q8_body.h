@@ -2,7 +2,8 @@
 // ISA: AVX-512 VNNI, AVX-VNNI, AVX2 maddubs, NEON SDOT, NEON widening multiply). Activations
 // are quantized on the fly to blocks of 32 (Q8Act, kernels_internal.h); weight rows are packed
 // per call into a panel on the stack (NR columns x one K block), 4 consecutive k of a column in
-// one 32-bit lane, which is what the 4-way dot-product instructions consume.
+// one 32-bit lane, which is what the 4-way dot-product instructions consume; a single row of
+// activations (gemv) reads the weight rows as they are instead.
 //
 // Policy `P`:
 //   VI / VF            integer and float vector types, LANES int32 lanes each

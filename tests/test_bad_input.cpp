@@ -7,8 +7,6 @@
 
 #include <algorithm>
 #include <cstdint>
-#include <fstream>
-#include <iterator>
 #include <string>
 #include <vector>
 
@@ -19,11 +17,6 @@
 using mut3r::Status;
 
 namespace {
-
-std::vector<uint8_t> read_bytes(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  return std::vector<uint8_t>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-}
 
 // Where the tensor table starts (the end of the key-value section: the first tensor's name,
 // after its length) and where the tensor data starts and ends, in a valid GGUF blob.
@@ -79,7 +72,7 @@ void load_and_run(const uint8_t* blob, size_t size, Outcome* o, bool run = true)
 
 void sweep_header(const std::string& name) {
   CAPTURE(name);
-  const std::vector<uint8_t> b = read_bytes(std::string(MUT3R_TEST_OUT) + "/" + name + ".gguf");
+  const std::vector<uint8_t> b = test::read_bytes(std::string(MUT3R_TEST_OUT) + "/" + name + ".gguf");
   REQUIRE(b.size() > 4096);
   size_t table = 0, data_begin = 0, data_end = 0;
   layout(b, &table, &data_begin, &data_end);

@@ -36,12 +36,7 @@ std::string golden(const std::string& m, const std::string& f) {
   return kData + "/golden/" + m + "/" + f;
 }
 
-std::vector<uint8_t> read_all(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  REQUIRE_MESSAGE(f.good(), "cannot read " << path);
-  return std::vector<uint8_t>((std::istreambuf_iterator<char>(f)),
-                              std::istreambuf_iterator<char>());
-}
+using test::read_bytes;
 
 void write_all(const std::string& path, const std::vector<uint8_t>& b) {
   std::ofstream f(path, std::ios::binary | std::ios::trunc);
@@ -163,7 +158,7 @@ struct JsonParser {
 };
 
 Json load_json(const std::string& path) {
-  const std::vector<uint8_t> b = read_all(path);
+  const std::vector<uint8_t> b = read_bytes(path);
   const std::string s(b.begin(), b.end());
   JsonParser jp{s};
   return jp.value();
@@ -580,7 +575,7 @@ TEST_CASE("pth errors: missing, truncated, bad zip, bad pickle") {
     CHECK(ck.open(kOut + "/convert-does-not-exist.pth", &err) == Status::io_error);
     CHECK(contains(err, "does-not-exist.pth"));
   }
-  const std::vector<uint8_t> good = read_all(golden("tiny-linear", "model.pth"));
+  const std::vector<uint8_t> good = read_bytes(golden("tiny-linear", "model.pth"));
   {  // first half of the file
     const std::string half = kOut + "/convert-truncated.pth";
     write_all(half, std::vector<uint8_t>(good.begin(), good.begin() + long(good.size() / 2)));
@@ -1109,7 +1104,7 @@ TEST_CASE("GGUF round trip: metadata, tensors of each type, alignment") {
   CHECK(ggml_row_bytes(GgmlType::q8_0, 33) == 0);
 
   // The same file, parsed in place.
-  const std::vector<uint8_t> bytes = read_all(path);
+  const std::vector<uint8_t> bytes = read_bytes(path);
   GgufFile g;
   REQUIRE(g.open_memory(bytes.data(), bytes.size(), &err) == Status::ok);
   const uint8_t* ga = static_cast<const uint8_t*>(g.tensor("a")->data);
@@ -1173,7 +1168,7 @@ TEST_CASE("GGUF errors: missing, truncated, bad magic, tensor offset past the en
   w.add_tensor("t", GgmlType::f32, {4}, v, 16);
   const std::string path = kOut + "/convert-one.gguf";
   REQUIRE(w.write(path, &err) == Status::ok);
-  std::vector<uint8_t> b = read_all(path);
+  std::vector<uint8_t> b = read_bytes(path);
   REQUIRE(b.size() == 96 + 32);
   REQUIRE(f.open(path, &err) == Status::ok);
   REQUIRE(b[82] == 0);
@@ -1210,7 +1205,7 @@ TEST_CASE("GGUF errors: missing, truncated, bad magic, tensor offset past the en
   CHECK(contains(err, "type"));
 
   // A truncated converted model, written to disk.
-  const std::vector<uint8_t> model = read_all(kOut + "/tiny-dpt.gguf");
+  const std::vector<uint8_t> model = read_bytes(kOut + "/tiny-dpt.gguf");
   write_all(kOut + "/convert-truncated.gguf",
             std::vector<uint8_t>(model.begin(), model.begin() + long(model.size() - 100)));
   CHECK(f.open(kOut + "/convert-truncated.gguf", &err) == Status::format_error);
@@ -1443,7 +1438,7 @@ TEST_CASE("mut3r_convert command line") {
   CHECK(!exists(out));
   CHECK(!exists(out + ".tmp"));
 
-  const std::vector<uint8_t> good = read_all(golden("tiny-dpt", "model.pth"));
+  const std::vector<uint8_t> good = read_bytes(golden("tiny-dpt", "model.pth"));
   const std::string half = kOut + "/convert-cli-truncated.pth";
   write_all(half, std::vector<uint8_t>(good.begin(), good.begin() + long(good.size() / 2)));
   CHECK(run(exe + " " + half + " " + out) == 1);
@@ -1478,7 +1473,7 @@ TEST_CASE("mut3r_convert command line") {
   // An existing output survives a failed run untouched.
   write_all(out, {'o', 'l', 'd'});
   CHECK(run(exe + " " + half + " " + out) == 1);
-  CHECK(read_all(out) == std::vector<uint8_t>{'o', 'l', 'd'});
+  CHECK(read_bytes(out) == std::vector<uint8_t>{'o', 'l', 'd'});
 
   CHECK(run(exe + " " + golden("tiny-dpt", "model.pth") + " " + out + " --type f32") == 0);
   GgufFile f;
@@ -1492,7 +1487,7 @@ TEST_CASE("mut3r_convert command line") {
   // The message names the problem.
   const std::string msg = kOut + "/convert-cli-msg.txt";
   std::system((exe + " " + half + " " + out + " 2>" + msg + " >/dev/null").c_str());
-  const std::vector<uint8_t> m = read_all(msg);
+  const std::vector<uint8_t> m = read_bytes(msg);
   const std::string text(m.begin(), m.end());
   CHECK(contains(text, "cli-truncated.pth"));
   CHECK(contains(text, "truncated"));

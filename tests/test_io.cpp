@@ -21,6 +21,7 @@
 #include "mut3r/mut3r_c.h"
 
 #include "test_stb.h"
+#include "test_util.h"
 
 using mut3r::Status;
 
@@ -32,10 +33,7 @@ std::string out_dir() {
   return d;
 }
 
-std::vector<uint8_t> read_bytes(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  return std::vector<uint8_t>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-}
+using test::read_bytes;
 
 bool file_exists(const std::string& p) {
   struct stat st;

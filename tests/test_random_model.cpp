@@ -27,12 +27,7 @@ namespace {
 
 const std::string kOut = MUT3R_TEST_OUT;
 
-std::vector<uint8_t> read_all(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  REQUIRE_MESSAGE(f.good(), "cannot read " << path);
-  return std::vector<uint8_t>((std::istreambuf_iterator<char>(f)),
-                              std::istreambuf_iterator<char>());
-}
+using test::read_bytes;
 
 bool exists(const std::string& path) { return access(path.c_str(), F_OK) == 0; }
 
@@ -238,7 +233,7 @@ TEST_CASE("random models are deterministic: same seed same bytes, other seed oth
   const std::string a = cleanup.add(mini_file("cut3r-mini-224-linear", 42, "a"));
   const std::string b = cleanup.add(mini_file("cut3r-mini-224-linear", 42, "b"));
   const std::string c = cleanup.add(mini_file("cut3r-mini-224-linear", 43, "c"));
-  const std::vector<uint8_t> fa = read_all(a), fb = read_all(b), fc = read_all(c);
+  const std::vector<uint8_t> fa = read_bytes(a), fb = read_bytes(b), fc = read_bytes(c);
   CHECK(fa.size() > 1000000);
   CHECK(fa == fb);
   CHECK(fa.size() == fc.size());
@@ -266,7 +261,7 @@ TEST_CASE("random models are deterministic: same seed same bytes, other seed oth
   // The DPT mini preset too.
   const std::string d1 = cleanup.add(mini_file("cut3r-mini-512-dpt", 5, "a"));
   const std::string d2 = cleanup.add(mini_file("cut3r-mini-512-dpt", 5, "b"));
-  CHECK(read_all(d1) == read_all(d2));
+  CHECK(read_bytes(d1) == read_bytes(d2));
 }
 
 TEST_CASE("random mini models run: finite outputs, conf >= 1") {

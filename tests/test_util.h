@@ -10,6 +10,8 @@
 #include <cstdint>
 #include <cstdio>
 #include <cstring>
+#include <fstream>
+#include <iterator>
 #include <string>
 #include <vector>
 
@@ -47,6 +49,13 @@ class GuardedBlob {
   uint8_t* guard_ = nullptr;
   size_t len_ = 0, capacity_ = 0;
 };
+
+// A whole file's bytes (the test fails if it cannot be read).
+inline std::vector<uint8_t> read_bytes(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  REQUIRE_MESSAGE(f.good(), "cannot read " << path);
+  return std::vector<uint8_t>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+}
 
 inline std::string data_dir() { return MUT3R_TEST_DATA; }
 inline std::string out_dir() { return MUT3R_TEST_OUT; }

@@ -513,25 +513,27 @@ TEST_CASE("work sharing: stolen ranges hand out every item once, owners front to
 
   // Teams larger than kMax: share() gives each thread its static range (no barrier, nothing
   // stolen), so it can be driven from one thread too.
+  // The same split from start() then drain(), as the int8 GEMM calls them around its own
+  // barrier.
   const int big = k::StealRanges::kMax + 6;
-  std::vector<int> seen_big(300, 0);
-  for (int t = 0; t < big; t++)
-    sr.share(t, big, 300, 4, 8, [&](int64_t a, int64_t b) {
-      CHECK(a == 300 * int64_t(t) / big);
-      CHECK(b == 300 * int64_t(t + 1) / big);
-      for (int64_t i = a; i < b; i++) seen_big[size_t(i)]++;
-    });
-  for (int i = 0; i < 300; i++) CHECK_MESSAGE(seen_big[size_t(i)] == 1, "item " << i);
-  // start() then drain(), as the int8 GEMM calls them around its own barrier: the same split.
-  std::vector<int> seen_sd(300, 0);
-  for (int t = 0; t < big; t++) sr.start(t, big, 300);
-  for (int t = 0; t < big; t++)
-    sr.drain(t, big, 300, 4, 8, [&](int64_t a, int64_t b) {
-      CHECK(a == 300 * int64_t(t) / big);
-      CHECK(b == 300 * int64_t(t + 1) / big);
-      for (int64_t i = a; i < b; i++) seen_sd[size_t(i)]++;
-    });
-  for (int i = 0; i < 300; i++) CHECK_MESSAGE(seen_sd[size_t(i)] == 1, "item " << i);
+  for (const bool via_start : {false, true}) {
+    CAPTURE(via_start);
+    std::vector<int> seen_big(300, 0);
+    if (via_start)
+      for (int t = 0; t < big; t++) sr.start(t, big, 300);
+    for (int t = 0; t < big; t++) {
+      auto f = [&](int64_t a, int64_t b) {
+        CHECK(a == 300 * int64_t(t) / big);
+        CHECK(b == 300 * int64_t(t + 1) / big);
+        for (int64_t i = a; i < b; i++) seen_big[size_t(i)]++;
+      };
+      if (via_start)
+        sr.drain(t, big, 300, 4, 8, f);
+      else
+        sr.share(t, big, 300, 4, 8, f);
+    }
+    for (int i = 0; i < 300; i++) CHECK_MESSAGE(seen_big[size_t(i)] == 1, "item " << i);
+  }
 }
 
 namespace {

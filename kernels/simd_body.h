@@ -823,7 +823,10 @@ struct Body {
           const int key0 = kbk * BK;
           const int nkv = std::min(BK, nk - key0), nv = (nkv + W - 1) / W;  // keys, vectors
           const bool add_bias = a.key_bias || nkv != nv * W;
-          float bmax[BQ];  // each row's max over this block
+          // Each row's max over this block. The two halves' score calls are written out: as a
+          // loop over KH they measured a few percent slower at 197 keys (not unrolled).
+          static_assert(KH == 2, "two halves per key block, written out below");
+          float bmax[BQ];
           const int nv0 = std::min(nv, BKV);
           att_scores_upto(nv0, qr, hd, kt + size_t(kbk) * KH * hd * BH, vscale,
                           add_bias ? kbias + key0 : nullptr, s, bmax);

@@ -25,10 +25,15 @@ void layout(const std::vector<uint8_t>& b, size_t* table, size_t* begin, size_t*
   std::string err;
   REQUIRE_MESSAGE(f.open_memory(b.data(), b.size(), &err) == Status::ok, err);
   REQUIRE(!f.tensors().empty());
+  // The first tensor's entry starts with its name as GGUF writes a string: a u64 length
+  // (little-endian), then the bytes.
   const std::string& first = f.tensors().front().name;
-  const auto at = std::search(b.begin() + 24, b.end(), first.begin(), first.end());
+  std::vector<uint8_t> entry(8);
+  for (int i = 0; i < 8; i++) entry[size_t(i)] = uint8_t(uint64_t(first.size()) >> (8 * i));
+  entry.insert(entry.end(), first.begin(), first.end());
+  const auto at = std::search(b.begin() + 24, b.end(), entry.begin(), entry.end());
   REQUIRE(at != b.end());
-  *table = size_t(at - b.begin()) - 8;
+  *table = size_t(at - b.begin());
   *begin = b.size();
   *end = 0;
   for (const mut3r::GgufTensor& t : f.tensors()) {

@@ -201,7 +201,9 @@ void bench_mini(const char* only) {
 
 void bench_attention(const char* only) {
   if (!want(only, "attention")) return;
-  std::printf("\nattention (n_q x n_k, heads x d)            ms  GFLOP/s  %%peak   (4 n_q n_k d per head)\n");
+  const char* bf16_path = k::attention_bf16_path();
+  std::printf("\nattention (n_q x n_k, heads x d)            ms  GFLOP/s  %%peak  bf16 ms  x f32   (4 n_q n_k d per "
+              "head; bf16 products: %s)\n", bf16_path ? bf16_path : "fp32 operands rounded, no bf16 dot product");
   enum Gating { kNone, kGates, kGatesProbe };
   struct A { int nq, nk, heads, hd; Gating gating; const char* what; };
   const A shapes[] = {
@@ -251,7 +253,11 @@ void bench_attention(const char* only) {
     const double gf = 4.0 * a.nq * a.nk * a.hd * a.heads / t * 1e-9;
     char name[80];
     std::snprintf(name, sizeof name, "%3d x %3d, %2d x %3d %s", a.nq, a.nk, a.heads, a.hd, a.what);
-    std::printf("%-40s %8.2f %8.1f %5.0f%%", name, t * 1e3, gf, 100.0 * gf / g_peak_f32);
+    k::AttentionArgs bf = args;  // AttentionArgs::bf16, the same call otherwise
+    bf.bf16 = true;
+    const double t_bf = best_seconds([&] { k::attention(bf); });
+    std::printf("%-40s %8.2f %8.1f %5.0f%% %8.2f %5.2fx", name, t * 1e3, gf, 100.0 * gf / g_peak_f32,
+                t_bf * 1e3, t / t_bf);
     if (a.gating != kNone) std::printf("   %.3fx ungated (%.2f ms, interleaved)", t / t_plain, t_plain * 1e3);
     std::printf("\n");
   }

@@ -44,6 +44,9 @@ if(MUT3R_SIMD)
       COMPILE_OPTIONS "-mavx2;-mfma;-mf16c;-mavxvnni;-Wno-maybe-uninitialized;-Wno-uninitialized")
     mut3r_variant(AVX512 isa_x86_avx512.cpp
                   -mavx512f -mavx512bw -mavx512dq -mavx512vl -mavx512vnni -mavx2 -mfma -mf16c)
+    # The avx512 variant's bf16 attention: its own source, as the variant runs without BF16.
+    mut3r_variant(AVX512BF16 attention_x86_avx512bf16.cpp
+                  -mavx512f -mavx512bw -mavx512dq -mavx512vl -mavx512vnni -mavx512bf16 -mavx2 -mfma -mf16c)
   elseif(_proc MATCHES "^(aarch64|arm64)$")
     mut3r_variant(NEON isa_arm_neon.cpp -march=armv8-a)
     mut3r_variant(NEON_DOTPROD isa_arm_neon_dotprod.cpp -march=armv8.2-a+dotprod)

@@ -23,10 +23,11 @@ size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int
   // Vector variants (blocks of at most kAttMaxQueryBlock queries x kAttMaxKeyBlock keys),
   // per thread: K^T of one head, the score block, the output block, the block's logits for
   // the probe, padded key bias, gate and per-key sums, the block maxima (key blocks of at
-  // least 4) and alignment slack; then one row of per-key sums per probe chunk.
+  // least 4), for bf16 one head's v and a query block, and alignment slack; then one row of
+  // per-key sums per probe chunk.
   const size_t BQ = kAttMaxQueryBlock, BK = kAttMaxKeyBlock;
   const size_t nkp = size_t(n_k) + BK, hd = size_t(head_dim);
-  const size_t simd = T * (nkp * hd + BQ * BK + BQ * hd + BQ * nkp + 3 * nkp + BQ * (nkp / 4) + 8 * 16) +
+  const size_t simd = T * (2 * nkp * hd + BQ * BK + 2 * BQ * hd + BQ * nkp + 3 * nkp + BQ * (nkp / 4) + 10 * 16) +
                       size_t(att_probe_chunks(int(T))) * nkp + 16;  // the probe's chunk sums
   return std::max(generic, simd);
 }
@@ -62,7 +63,10 @@ void attention_generic(const AttentionArgs& a) {
         for (int k = 0; k < nk; k++) {
           const float* kv = a.k + k * a.ldk + h * hd;
           float dot = 0.0f;
-          for (int d = 0; d < hd; d++) dot += qv[d] * kv[d];
+          if (a.bf16)
+            for (int d = 0; d < hd; d++) dot += bf16_round(qv[d]) * bf16_round(kv[d]);
+          else
+            for (int d = 0; d < hd; d++) dot += qv[d] * kv[d];
           float l = dot * a.scale;
           if (a.key_bias) l += a.key_bias[k];
           if (a.pair_g && !pair_mul) {
@@ -80,17 +84,27 @@ void attention_generic(const AttentionArgs& a) {
           sum += e;
         }
         const float inv = 1.0f / sum;
-        for (int k = 0; k < nk; k++) s[k] *= inv;
-        if (a.key_prob_sum)
-          for (int k = 0; k < nk; k++) ps[k] += s[k];
         const float rs = a.row_scale ? a.row_scale[qi] : 1.0f;
         float* o = a.out + qi * a.ldo + h * hd;
         for (int d = 0; d < hd; d++) o[d] = 0.0f;
-        for (int k = 0; k < nk; k++) {
-          const float p = s[k] * rs;
-          const float* vv = a.v + k * a.ldv + h * hd;
-          for (int d = 0; d < hd; d++) o[d] += p * vv[d];
+        if (a.bf16) {  // rounded exponentials, not yet normalised (as the vector kernels), weight v
+          for (int k = 0; k < nk; k++) {
+            const float p = bf16_round(s[k]);
+            const float* vv = a.v + k * a.ldv + h * hd;
+            for (int d = 0; d < hd; d++) o[d] += p * bf16_round(vv[d]);
+          }
+          const float r = rs / sum;
+          for (int d = 0; d < hd; d++) o[d] *= r;
         }
+        for (int k = 0; k < nk; k++) s[k] *= inv;
+        if (a.key_prob_sum)
+          for (int k = 0; k < nk; k++) ps[k] += s[k];
+        if (!a.bf16)
+          for (int k = 0; k < nk; k++) {
+            const float p = s[k] * rs;
+            const float* vv = a.v + k * a.ldv + h * hd;
+            for (int d = 0; d < hd; d++) o[d] += p * vv[d];
+          }
       }
     }
   }

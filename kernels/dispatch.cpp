@@ -34,6 +34,9 @@ const IsaTable* isa_table_avx2() { return nullptr; }
 #ifndef MUT3R_HAVE_AVX512
 const IsaTable* isa_table_avx512() { return nullptr; }
 #endif
+#ifndef MUT3R_HAVE_AVX512BF16
+void (*attention_avx512bf16())(const AttentionArgs& a) { return nullptr; }
+#endif
 #ifndef MUT3R_HAVE_NEON
 const IsaTable* isa_table_neon() { return nullptr; }
 #endif
@@ -109,6 +112,7 @@ const IsaTable& isa_table_generic() {
       "scalar",           peak_f32_generic,
       peak_int8_generic,  q8_quantize_planes_generic,
       q8_act_from_blocks_generic, q8_gemm_generic,
+      nullptr,            nullptr,
   };
   return t;
 }
@@ -141,6 +145,7 @@ CpuFeatures detect() {
     f.avx512vnni = zmm_os && ((c >> 11) & 1);
     __cpuid_count(7, 1, a, b, c, d);
     f.avxvnni = ymm_os && ((a >> 4) & 1);
+    f.avx512bf16 = zmm_os && ((a >> 5) & 1);
     if (!ymm_os) f.fma = f.f16c = false;
   }
 #endif
@@ -272,7 +277,7 @@ const char* cpu_features() {
     const struct { bool on; const char* name; } all[] = {
         {f.avx2, "avx2"},         {f.fma, "fma"},           {f.f16c, "f16c"},
         {f.avx512f, "avx512f"},   {f.avx512bw, "avx512bw"}, {f.avx512dq, "avx512dq"},
-        {f.avx512vl, "avx512vl"}, {f.avx512vnni, "avx512vnni"}, {f.avxvnni, "avxvnni"},
+        {f.avx512vl, "avx512vl"}, {f.avx512vnni, "avx512vnni"}, {f.avx512bf16, "avx512bf16"}, {f.avxvnni, "avxvnni"},
         {f.neon, "neon"},         {f.vfpv4, "vfpv4"},       {f.asimddp, "asimddp"},
     };
     buf[0] = 0;
@@ -300,7 +305,13 @@ void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float
   active_isa().linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
 }
 
-void attention(const AttentionArgs& a) { active_isa().attention(a); }
+void attention(const AttentionArgs& a) {
+  const IsaTable& t = active_isa();
+  if (a.bf16 && t.attention_bf16) return t.attention_bf16(a);
+  t.attention(a);
+}
+
+const char* attention_bf16_path() { return active_isa().attention_bf16_path; }
 
 void layernorm(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
                const float* b, float eps, float* y, int64_t ldy, const float* mod_scale,

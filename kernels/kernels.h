@@ -66,6 +66,11 @@ void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float
 //                   with g indexed like the queries and keys (self-attention only);
 //  row_scale[q]     probabilities of query q multiplied by row_scale[q] before weighting v;
 //  key_prob_sum[k]  += sum over heads and queries of the (final) probabilities of key k.
+// bf16 = true: the two products take bfloat16 operands, fp32 accumulation. q, k and v are
+// rounded to bf16 (nearest even), and so is each exponential before it weights v; scores,
+// softmax, its sums, row scaling and the probe stay fp32. Where the CPU has a bf16 dot product
+// (attention_bf16_path()) that is twice the multiply-adds per instruction; elsewhere the
+// roundings are applied to fp32 operands, same values up to the order of the sums.
 struct AttentionArgs {
   int n_q = 0, n_k = 0, n_heads = 0, head_dim = 0;
   const float* q = nullptr; int64_t ldq = 0;
@@ -80,12 +85,16 @@ struct AttentionArgs {
   float pair_eps = 1e-6f;
   const float* row_scale = nullptr;
   float* key_prob_sum = nullptr;
+  bool bf16 = false;
 
   // Caller-provided scratch of attention_scratch_floats(...) floats.
   float* scratch = nullptr;
 };
 size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int n_threads);
 void attention(const AttentionArgs& a);
+// The active variant's bf16 dot product for AttentionArgs::bf16 ("avx512-bf16"), or nullptr
+// when it has none (bf16 then runs as roundings of fp32 operands: no faster than fp32).
+const char* attention_bf16_path();
 
 // --- normalisation and activations --------------------------------------------------------
 

@@ -5,6 +5,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 
 #include "kernels.h"
 
@@ -194,6 +195,17 @@ inline void split_range(int64_t n, int t, int nt, int64_t align, int64_t* lo, in
 // Converts row `r` of W to float (n = W.cols values).
 void weight_row_to_f32(const Matrix& W, int64_t r, float* out);
 
+// x rounded to bfloat16 (nearest, ties to even), as a float: the low 16 bits cleared. NaN
+// stays NaN (the carry of the rounding could otherwise turn one into an infinity).
+inline float bf16_round(float x) {
+  if (x != x) return x;
+  uint32_t b;
+  std::memcpy(&b, &x, 4);
+  b = (b + 0x7fffu + ((b >> 16) & 1u)) & 0xffff0000u;
+  std::memcpy(&x, &b, 4);
+  return x;
+}
+
 // --- scalar references (*_generic.cpp) -----------------------------------------------------
 
 void linear_generic(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
@@ -294,6 +306,10 @@ struct IsaTable {
   void (*q8_act_from_blocks)(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
   void (*q8_gemm)(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
                   int64_t ldc);
+  // attention() with AttentionArgs::bf16 on the CPU's bf16 dot product, and its name; null
+  // when the variant has none (its attention() then rounds fp32 operands).
+  void (*attention_bf16)(const AttentionArgs& a);
+  const char* attention_bf16_path;
 };
 
 const IsaTable& active_isa();
@@ -310,11 +326,15 @@ const IsaTable* isa_table_avx2();
 const IsaTable* isa_table_avx512();
 const IsaTable* isa_table_neon();
 const IsaTable* isa_table_neon_dotprod();
+// The avx512 variant's attention on AVX-512 BF16 (its own source, attention_x86_avx512bf16.cpp,
+// compiled with -mavx512bf16), or nullptr when this build or CPU has none.
+void (*attention_avx512bf16())(const AttentionArgs& a);
 
 // CPU feature bits the dispatcher detected (x86: cpuid/xgetbv; Linux ARM: getauxval).
 struct CpuFeatures {
   bool avx2 = false, fma = false, f16c = false, avx512f = false, avx512bw = false,
-       avx512dq = false, avx512vl = false, avx512vnni = false, avxvnni = false;
+       avx512dq = false, avx512vl = false, avx512vnni = false, avx512bf16 = false,
+       avxvnni = false;
   bool neon = false, vfpv4 = false, asimddp = false;
 };
 const CpuFeatures& cpu();

@@ -24,6 +24,7 @@
 #include <cstring>
 #include <ctime>
 #include <limits>
+#include <type_traits>
 
 #include "kernels.h"
 #include "kernels_internal.h"
@@ -63,6 +64,12 @@ template <class T>
 inline void peak_keep(T& v) {
   __asm__ volatile("" : "+m"(v));
 }
+
+// Tr::BF16_DOT, or false where the traits do not say.
+template <class T, class = void>
+struct HasBf16Dot : std::false_type {};
+template <class T>
+struct HasBf16Dot<T, std::void_t<decltype(T::BF16_DOT)>> : std::bool_constant<T::BF16_DOT> {};
 
 template <class Tr>
 struct Body {
@@ -682,21 +689,46 @@ struct Body {
   static constexpr int BQ = Tr::ATT_BQ, BKV = Tr::ATT_BKV, BH = BKV * W, KH = 2, BK = KH * BH,
                        DC = Tr::ATT_DC;
 
-  // s[BQ][NV vectors] (row stride BK) = (q rows . kt half ([hd][BH])) * scale + bias (null:
-  // none), and each row's max in mx, from the registers: NV < BKV for a last half that holds
-  // fewer keys.
-  template <int NV>
+  // bf16 products (AttentionArgs::bf16). With the traits' bf16 dot product (Tr::BF16_DOT;
+  // dot_bf16(acc, a, b) adds to each fp32 lane the two products of the bf16 pairs in that lane
+  // of a and b) the operands are kept as bf16 pairs in 32-bit lanes (float arrays holding the
+  // bits), which halves the steps of both products:
+  //   K, per half of a key block: kt[j][key] = (k[key][2j], k[key][2j + 1]), j < hd / 2
+  //   V:                          vr[i][d] = (v[2i][d], v[2i + 1][d])
+  //   q rows, exponentials:       bf16 in their order, a pair per 32 bits (broadcast whole).
+  // Without it the same roundings (round_bf16) are applied to fp32 operands.
+  static constexpr bool NATIVE_BF16 = HasBf16Dot<Tr>::value;
+
+  // x rounded to bf16 (nearest, ties to even) as floats, the low 16 bits cleared; NaN stays
+  // NaN. The vector form of bf16_round.
+  static V round_bf16(V x) {
+    using VU = xsimd::batch<uint32_t, A>;
+    const VU b = xsimd::bitwise_cast<VU>(x);
+    const VU r = (b + VU(0x7fffu) + ((b >> 16) & VU(1u))) & VU(0xffff0000u);
+    return xsimd::select(x != x, x, xsimd::bitwise_cast<V>(r));
+  }
+
+  // s[BQ][NV vectors] (row stride BK) = (q rows . kt half) * scale + bias (null: none), and
+  // each row's max in mx, from the registers: NV < BKV for a last half that holds fewer keys.
+  // PAIRS: q rows and kt hold bf16 pairs (hd / 2 steps of the bf16 dot), else floats.
+  template <int NV, bool PAIRS>
   static void att_scores(const float* const* qr, int hd, const float* kt, V scale,
                          const float* bias, float* s, float* mx) {
     V acc[BQ][NV];
     for (int i = 0; i < BQ; i++)
       for (int v = 0; v < NV; v++) acc[i][v] = V(0.0f);
-    for (int j = 0; j < hd; j++) {
+    const int steps = PAIRS ? hd / 2 : hd;
+    for (int j = 0; j < steps; j++) {
       V kv[NV];
       for (int v = 0; v < NV; v++) kv[v] = V::load_aligned(kt + j * BH + v * W);
       for (int i = 0; i < BQ; i++) {
         const V qb(qr[i][j]);
-        for (int v = 0; v < NV; v++) acc[i][v] = vfma(qb, kv[v], acc[i][v]);
+        for (int v = 0; v < NV; v++) {
+          if constexpr (PAIRS)
+            acc[i][v] = Tr::dot_bf16(acc[i][v], qb, kv[v]);
+          else
+            acc[i][v] = vfma(qb, kv[v], acc[i][v]);
+        }
       }
     }
     for (int i = 0; i < BQ; i++) {
@@ -710,59 +742,78 @@ struct Body {
       mx[i] = Tr::hmax(m);
     }
   }
-  template <int NV = BKV>
+  template <bool PAIRS, int NV = BKV>
   static void att_scores_upto(int nv, const float* const* qr, int hd, const float* kt, V scale,
                               const float* bias, float* s, float* mx) {
     if constexpr (NV > 1) {
-      if (nv < NV) return att_scores_upto<NV - 1>(nv, qr, hd, kt, scale, bias, s, mx);
+      if (nv < NV) return att_scores_upto<PAIRS, NV - 1>(nv, qr, hd, kt, scale, bias, s, mx);
     }
-    att_scores<NV>(qr, hd, kt, scale, bias, s, mx);
+    att_scores<NV, PAIRS>(qr, hd, kt, scale, bias, s, mx);
   }
 
-  // o[BQ][NC vectors] = o * alpha + p[BQ][nk] . v[nk][NC vectors]; alpha null: o = p . v
-  // (the first key block: o is not read).
-  template <int NC>
-  static void att_pv(const float* p, int nk, const float* vb, int64_t ldv, float* o, int ldo,
-                     const float* alpha) {
+  // o[BQ][NC vectors] = o * alpha + p[BQ][n] . v[n][NC vectors], p's rows ldp apart; alpha
+  // null: o = p . v (the first key block: o is not read). PAIRS: n pairs of keys, p and v as
+  // bf16 pairs; else n keys.
+  template <int NC, bool PAIRS>
+  static void att_pv(const float* p, int ldp, int n, const float* vb, int64_t ldv, float* o,
+                     int ldo, const float* alpha) {
     V acc[BQ][NC];
     for (int i = 0; i < BQ; i++)
       for (int c = 0; c < NC; c++)
         acc[i][c] = alpha ? V::load_aligned(o + i * ldo + c * W) * V(alpha[i]) : V(0.0f);
-    for (int kk = 0; kk < nk; kk++) {
+    for (int kk = 0; kk < n; kk++) {
       const float* vr = vb + kk * ldv;
       V vv[NC];
       for (int c = 0; c < NC; c++) vv[c] = V::load_unaligned(vr + c * W);
       for (int i = 0; i < BQ; i++) {
-        const V pb(p[i * BK + kk]);
-        for (int c = 0; c < NC; c++) acc[i][c] = vfma(pb, vv[c], acc[i][c]);
+        const V pb(p[i * ldp + kk]);
+        for (int c = 0; c < NC; c++) {
+          if constexpr (PAIRS)
+            acc[i][c] = Tr::dot_bf16(acc[i][c], pb, vv[c]);
+          else
+            acc[i][c] = vfma(pb, vv[c], acc[i][c]);
+        }
       }
     }
     for (int i = 0; i < BQ; i++)
       for (int c = 0; c < NC; c++) acc[i][c].store_aligned(o + i * ldo + c * W);
   }
 
-  template <int NC>
-  static void att_pv_upto(int nc, const float* p, int nk, const float* vb, int64_t ldv, float* o,
-                          int ldo, const float* alpha) {
+  template <int NC, bool PAIRS>
+  static void att_pv_upto(int nc, const float* p, int ldp, int n, const float* vb, int64_t ldv,
+                          float* o, int ldo, const float* alpha) {
     if constexpr (NC > 1) {
-      if (nc < NC) return att_pv_upto<NC - 1>(nc, p, nk, vb, ldv, o, ldo, alpha);
+      if (nc < NC) return att_pv_upto<NC - 1, PAIRS>(nc, p, ldp, n, vb, ldv, o, ldo, alpha);
     }
-    att_pv<NC>(p, nk, vb, ldv, o, ldo, alpha);
+    att_pv<NC, PAIRS>(p, ldp, n, vb, ldv, o, ldo, alpha);
   }
 
   static size_t att_thread_floats(int n_k, int hd) {
     const size_t nkp = size_t((n_k + BK - 1) / BK) * BK;
-    return nkp * size_t(hd) + size_t(BQ) * BK + size_t(BQ) * hd + size_t(BQ) * nkp + 2 * nkp +
-           size_t(BQ) * (nkp / BK) + 8 * 16;
+    return 2 * nkp * size_t(hd) + size_t(BQ) * BK + 2 * size_t(BQ) * hd + size_t(BQ) * nkp +
+           2 * nkp + size_t(BQ) * (nkp / BK) + 10 * 16;
   }
 
   static void attention(const AttentionArgs& a) {
+    if (a.bf16)
+      attention_impl<true>(a);
+    else
+      attention_impl<false>(a);
+  }
+  // AttentionArgs::bf16 set (the bf16 source's entry point).
+  static void attention_bf16(const AttentionArgs& a) { attention_impl<true>(a); }
+
+  template <bool BF>
+  static void attention_impl(const AttentionArgs& a) {
+    constexpr bool PAIRS = BF && NATIVE_BF16;   // bf16 pairs into the bf16 dot product
+    constexpr bool ROUND = BF && !NATIVE_BF16;  // fp32 operands rounded to bf16
     const int hd = a.head_dim, nk = a.n_k;
     if (hd % W != 0 || a.n_q <= 0 || nk <= 0 || BQ > kAttMaxQueryBlock || BK > kAttMaxKeyBlock ||
         a.n_heads <= 0)
       return attention_generic(a);
     const int nkb = (nk + BK - 1) / BK, nkp = nkb * BK;
     const int nqb = (a.n_q + BQ - 1) / BQ;
+    const int khs = (PAIRS ? hd / 2 : hd) * BH;  // floats per half of a key block of K^T
     const bool probe = a.key_prob_sum != nullptr;
     const bool pair_mul = a.pair_g && a.pair_beta == 1.0f;
     const bool pair_log = a.pair_g && !pair_mul;
@@ -788,7 +839,10 @@ struct Body {
       float* kbias = align16(lg + size_t(BQ) * nkp);
       float* gpad = align16(kbias + nkp);
       float* mblk = align16(gpad + nkp);  // [BQ][nkb] running max when each key block was seen
+      float* vr = align16(mblk + BQ * nkb);  // bf16: this head's v, rounded or as key pairs
+      float* qbuf = align16(vr + size_t(nkp) * hd);  // bf16: the query block's rows
       float* ps = nullptr;                // the probe: the current chunk's per-key sums
+      alignas(64) float pp[PAIRS ? BQ * BK / 2 : 1];  // PAIRS: the exponentials as bf16 pairs
       // Scores in base 2: the scale, the key bias and the log gate's beta times log2 e.
       constexpr float kLog2e = 1.44269504088896341f;
       for (int kk = 0; kk < nkp; kk++) {
@@ -798,13 +852,35 @@ struct Body {
       int cur = -1;
       const V vscale(a.scale * kLog2e), veps(a.pair_eps), vbeta(a.pair_beta * kLog2e), one(1.0f);
       auto query_block = [&](int h, int qb) __attribute__((always_inline)) {
-        if (h != cur) {  // K^T of this head, halves [hd][BH], padded keys zero
+        if (h != cur) {  // K^T of this head, halves of [hd][BH] (PAIRS: [hd / 2][BH]), keys
+                         // past the last zero; with bf16, v too
           for (int hb = 0; hb < nkb * KH; hb++) {
-            float* dst = kt + size_t(hb) * hd * BH;
+            float* dst = kt + size_t(hb) * khs;
             const int key0 = hb * BH, nkey = std::max(0, std::min(BH, nk - key0));
-            if (nkey > 0) transpose(a.k + int64_t(key0) * a.ldk + h * hd, nkey, hd, a.ldk, dst, BH);
-            for (int j = 0; j < hd; j++)
+            const float* ks = a.k + int64_t(key0) * a.ldk + h * hd;
+            if constexpr (PAIRS) {  // the rows as pairs in vr (free until v is packed), transposed
+              for (int r = 0; r < nkey; r++)
+                for (int d = 0; d < hd; d += W)
+                  Tr::store_bf16(V::load_unaligned(ks + int64_t(r) * a.ldk + d), vr + r * (hd / 2) + d / 2);
+              if (nkey > 0) transpose(vr, nkey, hd / 2, hd / 2, dst, BH);
+            } else if (nkey > 0) {
+              transpose(ks, nkey, hd, a.ldk, dst, BH);
+            }
+            for (int j = 0; j < khs / BH; j++)
               for (int kk = nkey; kk < BH; kk++) dst[j * BH + kk] = 0.0f;
+            if constexpr (ROUND)
+              for (int j = 0; j < khs; j += W) round_bf16(V::load_aligned(dst + j)).store_aligned(dst + j);
+          }
+          if constexpr (PAIRS) {  // key pairs of v, an odd last key paired with zeros
+            for (int i = 0; 2 * i < nk; i++) {
+              const float* v0 = a.v + int64_t(2 * i) * a.ldv + h * hd;
+              const float* v1 = 2 * i + 1 < nk ? v0 + a.ldv : nullptr;
+              for (int d = 0; d < hd; d += W) Tr::interleave_bf16(v0 + d, v1 ? v1 + d : nullptr, vr + size_t(i) * hd + d);
+            }
+          } else if constexpr (ROUND) {
+            for (int r = 0; r < nk; r++)
+              for (int d = 0; d < hd; d += W)
+                round_bf16(V::load_unaligned(a.v + int64_t(r) * a.ldv + h * hd + d)).store_aligned(vr + size_t(r) * hd + d);
           }
           cur = h;
         }
@@ -815,6 +891,13 @@ struct Body {
         for (int i = 0; i < BQ; i++) {
           const int qi = q0 + std::min(i, nq - 1);
           qr[i] = a.q + int64_t(qi) * a.ldq + h * hd;
+          if constexpr (PAIRS) {
+            for (int d = 0; d < hd; d += W) Tr::store_bf16(V::load_unaligned(qr[i] + d), qbuf + i * (hd / 2) + d / 2);
+            qr[i] = qbuf + i * (hd / 2);
+          } else if constexpr (ROUND) {
+            for (int d = 0; d < hd; d += W) round_bf16(V::load_unaligned(qr[i] + d)).store_aligned(qbuf + i * hd + d);
+            qr[i] = qbuf + i * hd;
+          }
           mrow[i] = -INFINITY;
           lsum[i] = V(0.0f);
           gq[i] = a.pair_g ? 1.0f - a.pair_g[qi] : 0.0f;
@@ -828,12 +911,12 @@ struct Body {
           static_assert(KH == 2, "two halves per key block, written out below");
           float bmax[BQ];
           const int nv0 = std::min(nv, BKV);
-          att_scores_upto(nv0, qr, hd, kt + size_t(kbk) * KH * hd * BH, vscale,
-                          add_bias ? kbias + key0 : nullptr, s, bmax);
+          att_scores_upto<PAIRS>(nv0, qr, hd, kt + size_t(kbk) * KH * khs, vscale,
+                                 add_bias ? kbias + key0 : nullptr, s, bmax);
           if (nv > BKV) {
             float bmax1[BQ];
-            att_scores_upto(nv - BKV, qr, hd, kt + (size_t(kbk) * KH + 1) * hd * BH, vscale,
-                            add_bias ? kbias + key0 + BH : nullptr, s + BH, bmax1);
+            att_scores_upto<PAIRS>(nv - BKV, qr, hd, kt + (size_t(kbk) * KH + 1) * khs, vscale,
+                                   add_bias ? kbias + key0 + BH : nullptr, s + BH, bmax1);
             for (int i = 0; i < BQ; i++) bmax[i] = std::max(bmax[i], bmax1[i]);
           }
           for (int i = 0; i < BQ; i++) {
@@ -859,16 +942,26 @@ struct Body {
               V e = exp2_nonpos(V::load_aligned(s + i * BK + v * W) - vm);
               if (pair_mul)
                 e *= xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + key0 + v * W));
-              e.store_aligned(s + i * BK + v * W);
+              if constexpr (PAIRS)
+                Tr::store_bf16(e, pp + i * (BK / 2) + v * (W / 2));
+              else
+                (ROUND ? round_bf16(e) : e).store_aligned(s + i * BK + v * W);
               if (probe) e.store_aligned(lg + size_t(i) * nkp + key0 + v * W);
               sum += e;
             }
             lsum[i] = vfma(lsum[i], V(alpha[i]), sum);
           }
-          const float* vb = a.v + int64_t(key0) * a.ldv + h * hd;
           for (int d0 = 0; d0 < hd; d0 += DC * W) {
             const int nc = std::min(DC, (hd - d0) / W);
-            att_pv_upto<DC>(nc, s, nkv, vb + d0, a.ldv, o + d0, hd, kbk > 0 ? alpha : nullptr);
+            const float* al = kbk > 0 ? alpha : nullptr;
+            if constexpr (PAIRS)
+              att_pv_upto<DC, true>(nc, pp, BK / 2, (nkv + 1) / 2, vr + size_t(key0 / 2) * hd + d0,
+                                    hd, o + d0, hd, al);
+            else if constexpr (ROUND)
+              att_pv_upto<DC, false>(nc, s, BK, nkv, vr + size_t(key0) * hd + d0, hd, o + d0, hd, al);
+            else
+              att_pv_upto<DC, false>(nc, s, BK, nkv, a.v + int64_t(key0) * a.ldv + h * hd + d0,
+                                     a.ldv, o + d0, hd, al);
           }
         }
         for (int i = 0; i < nq; i++) lrow[i] = xsimd::hadd(lsum[i]);

@@ -86,6 +86,9 @@ TEST_CASE("kernel variants: the one chosen, the ones this CPU runs") {
   }
   CHECK(!isas().empty());
   CHECK(isas().front() == "generic");
+  // The bf16 dot product for AttentionArgs::bf16: AVX-512 BF16 in the avx512 variant only.
+  std::printf("kernels: bf16 attention: %s\n", k::attention_bf16_path() ? k::attention_bf16_path() : "none");
+  CHECK((k::attention_bf16_path() != nullptr) == (std::string(k::isa_name()) == "avx512" && k::cpu().avx512bf16));
   // Errors are reported, never a crash, and leave the variant in place.
   const std::string before = k::isa_name();
   const char* err = nullptr;
@@ -601,9 +604,12 @@ struct AttnRef {
 };
 
 // Plain definition: logits, optional biases/gates, softmax, optional row scaling, weighted sum.
+// a.bf16: q, k, v rounded to bf16, and each exponential exp(l - the row's max) before it
+// weights v (the sum that normalises them is of the exponentials as computed).
 AttnRef attention_ref(const k::AttentionArgs& a) {
   AttnRef r;
   const int hd = a.head_dim;
+  auto op = [&](float x) { return double(a.bf16 ? k::bf16_round(x) : x); };
   r.out.assign(size_t(a.n_q) * a.ldo, 0.0);
   r.psum.assign(size_t(a.n_k), 0.0);
   std::vector<double> s(size_t(a.n_k));
@@ -612,7 +618,7 @@ AttnRef attention_ref(const k::AttentionArgs& a) {
       double mx = -1e300;
       for (int kk = 0; kk < a.n_k; kk++) {
         double dot = 0;
-        for (int d = 0; d < hd; d++) dot += double(a.q[q * a.ldq + h * hd + d]) * a.k[kk * a.ldk + h * hd + d];
+        for (int d = 0; d < hd; d++) dot += op(a.q[q * a.ldq + h * hd + d]) * op(a.k[kk * a.ldk + h * hd + d]);
         double l = dot * a.scale;
         if (a.key_bias) l += a.key_bias[kk];
         if (a.pair_g)
@@ -625,11 +631,39 @@ AttnRef attention_ref(const k::AttentionArgs& a) {
       for (int kk = 0; kk < a.n_k; kk++) {
         const double p = s[size_t(kk)] / sum;
         r.psum[size_t(kk)] += p;
-        const double ps = p * (a.row_scale ? a.row_scale[q] : 1.0f);
-        for (int d = 0; d < hd; d++) r.out[size_t(q) * a.ldo + h * hd + d] += ps * a.v[kk * a.ldv + h * hd + d];
+        const double pw = a.bf16 ? op(float(s[size_t(kk)])) / sum : p;
+        const double ps = pw * (a.row_scale ? a.row_scale[q] : 1.0f);
+        for (int d = 0; d < hd; d++) r.out[size_t(q) * a.ldo + h * hd + d] += ps * op(a.v[kk * a.ldv + h * hd + d]);
       }
     }
   return r;
+}
+
+// Random inputs of an attention case: q, k, v as column slices of one fused buffer (leading
+// dimension 3C, like the engine), gate values g in [0, 1), log-domain key biases and row
+// scales in (0, 1]; args points into them (shapes, q / k / v, scale 1/sqrt(hd); no output).
+struct AttnInputs {
+  std::vector<float> qkv, g, bias, rs;
+  k::AttentionArgs args;
+};
+AttnInputs attn_inputs(int nq, int nk, int heads, int hd, uint32_t seed, uint32_t gate_seed) {
+  const int C = heads * hd, n = std::max(nq, nk);
+  AttnInputs in;
+  in.qkv = randn(size_t(n) * 3 * C, seed);
+  in.g.resize(size_t(n));
+  in.bias.resize(size_t(nk));
+  in.rs.resize(size_t(nq));
+  std::mt19937 rng(gate_seed);
+  std::uniform_real_distribution<float> U(0.0f, 0.999f);
+  for (auto& x : in.g) x = U(rng);
+  for (auto& x : in.bias) x = std::log(std::max(1e-6f, 1.0f - U(rng)));
+  for (auto& x : in.rs) x = 1.0f - U(rng);
+  k::AttentionArgs& a = in.args;
+  a.n_q = nq; a.n_k = nk; a.n_heads = heads; a.head_dim = hd;
+  a.q = in.qkv.data(); a.k = in.qkv.data() + C; a.v = in.qkv.data() + 2 * C;
+  a.ldq = a.ldk = a.ldv = 3 * C;
+  a.scale = 1.0f / std::sqrt(float(hd));
+  return in;
 }
 
 }  // namespace
@@ -646,21 +680,11 @@ TEST_CASE("attention: head dims 8..128, N and N + 1 tokens, cross, every gating 
       for (int opt = 0; opt < 7; opt++) {
         CAPTURE(sh.nq); CAPTURE(sh.nk); CAPTURE(sh.heads); CAPTURE(sh.hd); CAPTURE(opt);
         const int C = sh.heads * sh.hd;
-        // q, k, v as column slices of one fused buffer (leading dimension 3C), like the engine.
-        const int n = std::max(sh.nq, sh.nk);
-        const auto qkv = randn(size_t(n) * 3 * C, 21u + sh.hd + sh.nk);
-        std::vector<float> g(static_cast<size_t>(n)), bias(size_t(sh.nk)), rs(size_t(sh.nq));
-        std::mt19937 rng(5);
-        std::uniform_real_distribution<float> U(0.0f, 0.999f);
-        for (auto& x : g) x = U(rng);
-        for (auto& x : bias) x = std::log(std::max(1e-6f, 1.0f - U(rng)));
-        for (auto& x : rs) x = 1.0f - U(rng);
-        k::AttentionArgs a;
-        a.n_q = sh.nq; a.n_k = sh.nk; a.n_heads = sh.heads; a.head_dim = sh.hd;
-        a.q = qkv.data(); a.ldq = 3 * C; a.k = qkv.data() + C; a.ldk = 3 * C; a.v = qkv.data() + 2 * C; a.ldv = 3 * C;
+        const AttnInputs in = attn_inputs(sh.nq, sh.nk, sh.heads, sh.hd, 21u + sh.hd + sh.nk, 5);
+        const std::vector<float>&g = in.g, &bias = in.bias, &rs = in.rs;
+        k::AttentionArgs a = in.args;
         std::vector<float> out(size_t(sh.nq) * (C + 2), 7.0f);
         a.out = out.data(); a.ldo = C + 2;
-        a.scale = 1.0f / std::sqrt(float(sh.hd));
         std::vector<float> psum(size_t(sh.nk), 0.5f);
         const bool self = sh.nq == sh.nk;
         if (opt == 1) a.key_bias = bias.data();
@@ -734,6 +758,62 @@ TEST_CASE("attention: keys masked by a -inf key bias get probability exactly 0, 
     double total = 0;
     for (float p : psum[1]) total += p;
     CHECK(total == doctest::Approx(double(heads) * nq).epsilon(1e-5));
+  });
+}
+
+TEST_CASE("attention, bf16 products: the documented roundings, every variant (bf16 dot product where the CPU has one)") {
+  // Against the reference with the same roundings: q, k, v to bf16, each exponential of a
+  // row (relative to its max) to bf16 before it weights v. With at most 24 keys (one key block
+  // on every variant; armv7's are the smallest) the kernels round the very same exponentials as the reference, so only
+  // fp32 sums separate them, and leaving out any one rounding shows (the f32 products are 30
+  // times further off). With more keys the online softmax's running max can move between
+  // blocks, and so can the point an exponential is rounded at: errors of bf16's size, still
+  // well under those of the f32 products. So does the multiplicative gate (pair_beta = 1),
+  // which scales the exponentials after they are taken.
+  std::printf("kernels: bf16 attention path of the best variant: %s\n", [] {
+    const std::string before = k::isa_name();
+    k::set_isa("best");
+    const char* p = k::attention_bf16_path();
+    k::set_isa(before.c_str());
+    return p ? p : "none (fp32 operands rounded)";
+  }());
+  struct Shape { int nq, nk, heads, hd; double tol; };
+  const Shape shapes[] = {{1, 1, 1, 16, 1e-9},   {7, 24, 2, 16, 1e-9},  {17, 5, 3, 48, 1e-9},
+                          {33, 23, 2, 64, 1e-9}, {4, 9, 1, 128, 1e-9},  {13, 1, 2, 32, 1e-9},
+                          {32, 32, 2, 16, 3e-6}, {65, 65, 2, 48, 3e-6}, {200, 201, 1, 64, 3e-6}, {40, 769, 2, 64, 3e-6}};
+  for_each_isa([&] {
+    for (Shape sh : shapes) {
+      for (int opt = 0; opt < 5; opt++) {
+        CAPTURE(sh.nq); CAPTURE(sh.nk); CAPTURE(sh.heads); CAPTURE(sh.hd); CAPTURE(opt);
+        const int C = sh.heads * sh.hd;
+        const AttnInputs in = attn_inputs(sh.nq, sh.nk, sh.heads, sh.hd, 41u + sh.hd + sh.nk, 6);
+        const std::vector<float>&g = in.g, &bias = in.bias, &rs = in.rs;
+        k::AttentionArgs a = in.args;
+        a.ldo = C; a.bf16 = true;
+        const bool self = sh.nq == sh.nk;
+        if (opt == 1) a.key_bias = bias.data();
+        if ((opt == 2 || opt == 3) && self) { a.pair_g = g.data(); a.pair_beta = 2.0f; }
+        if (opt == 3) { a.key_bias = bias.data(); a.row_scale = rs.data(); }
+        if (opt == 4 && self) { a.pair_g = g.data(); a.pair_beta = 1.0f; }
+        const bool one_block = sh.tol < 1e-6, mul_gate = a.pair_g && a.pair_beta == 1.0f;
+        std::vector<float> out(size_t(sh.nq) * C), psum(size_t(sh.nk), 0.0f);
+        a.out = out.data(); a.key_prob_sum = psum.data();
+        std::vector<float> scratch(k::attention_scratch_floats(sh.nq, sh.nk, sh.heads, sh.hd, k::max_threads()));
+        a.scratch = scratch.data();
+        k::attention(a);
+        const AttnRef r = attention_ref(a);
+        CHECK(nmse(out.data(), r.out.data(), out.size()) < (mul_gate ? 1e-5 : sh.tol));
+        CHECK(nmse(psum.data(), r.psum.data(), psum.size()) < 1e-9);  // the probe: fp32 softmax
+        if (sh.nk > 1 && !mul_gate) {  // the roundings are there: f32 products are further off
+          k::AttentionArgs f = a;
+          std::vector<float> out32(out.size()), p32(psum.size(), 0.0f);
+          f.bf16 = false; f.out = out32.data(); f.key_prob_sum = p32.data();
+          k::attention(f);
+          CHECK(nmse(out32.data(), r.out.data(), out.size()) >
+                (one_block ? 30 : 3) * nmse(out.data(), r.out.data(), out.size()));
+        }
+      }
+    }
   });
 }
 

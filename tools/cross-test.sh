@@ -54,7 +54,7 @@ variants() { "$@" -tc='kernel variants*' | grep '^kernels:' ; }
 check_isa_objects() {
   local dir="$1/kernels/CMakeFiles/mut3r_kernels.dir" nm="${2:-nm}" o bad=0 weak
   command -v "$nm" >/dev/null || { echo "cross-test: $nm not found, skipping the symbol check"; return 0; }
-  for o in "$dir"/isa_*.cpp.o "$dir"/q8_*.cpp.o; do
+  for o in "$dir"/isa_*.cpp.o "$dir"/q8_*.cpp.o "$dir"/attention_*_*.cpp.o; do
     [ -e "$o" ] || continue
     # Allowed: the exception personality reference, and xsimd's NEON wrappers of the
     # vreinterpret/vget intrinsics (no instruction of their own, identical in every variant).

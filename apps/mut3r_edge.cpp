@@ -65,6 +65,10 @@ void print_usage(FILE* f) {
           "  --threads N         compute threads (0 = default)\n"
           "  --isa NAME          kernel variant: generic, avx2, avx512, neon, neon-dotprod, or\n"
           "                      best (default; also set by the MUT3R_ISA environment variable)\n"
+          "  --attention P       precision of the attention products: auto (default: bf16\n"
+          "                      where q, k, v come from Q8_0 weights and the CPU has a bf16\n"
+          "                      dot product, else f32), f32, or bf16 (everywhere; without\n"
+          "                      the instruction: same values, no faster)\n"
           "  --weights HOW       map (default): the model file mapped read-only; read: read\n"
           "                      into memory (2 MiB pages where the kernel gives them), which\n"
           "                      can be faster where 4 KiB page misses are costly\n"
@@ -86,6 +90,8 @@ void print_usage(FILE* f) {
           "                      MODEL's outputs are from REF's: max|d|/max|ref| and\n"
           "                      sum|d|/sum|ref|, depth AbsRel and delta<1.25, pose deviation.\n"
           "                      E.g. a q8_0 conversion against the f32 one on your footage.\n"
+          "                      REF runs with f32 attention products: --compare with\n"
+          "                      REF = MODEL and --attention bf16 shows what bf16 costs.\n"
           "  -q, --quiet         print nothing but errors\n"
           "  -h, --help          show this help and exit\n"
           "\n"
@@ -196,6 +202,7 @@ struct Options {
   int threads = 0;
   std::string isa;
   mut3r::WeightStorage weights = mut3r::WeightStorage::map;
+  mut3r::AttentionPrecision attention = mut3r::AttentionPrecision::automatic;
   float conf_thr = 1.5f;
   bool npy = false;
   OutputSelection outputs;
@@ -264,6 +271,10 @@ Options parse_args(int argc, char** argv) {
       if (v == "map") o.weights = mut3r::WeightStorage::map;
       else if (v == "read") o.weights = mut3r::WeightStorage::read;
       else usage_error("bad --weights '" + v + "': expected map or read");
+    } else if (name == "--attention") {
+      const std::string v = value();
+      if (!mut3r::attention_precision_from_name(v, &o.attention))
+        usage_error("bad --attention '" + v + "': expected auto, f32 or bf16");
     } else if (name == "--isa") {
       o.isa = value();
       const char* why = nullptr;
@@ -603,6 +614,7 @@ int run(const Options& o) {
   sopt.width = W;
   sopt.height = H;
   sopt.threads = o.threads;
+  sopt.attention = o.attention;
   sopt.gate = o.gate;
   sopt.gate.enabled = gated;
   // --compare compares every selected map, also those only --npy would write.
@@ -616,7 +628,9 @@ int run(const Options& o) {
     run_error("cannot create a " + std::to_string(W) + "x" + std::to_string(H) + " stream: " + err);
   mut3r::Stream ref_stream;
   mut3r::OutputComparison comparison;
-  if (!o.compare.empty() && ref_stream.create(ref_model, sopt, &err) != mut3r::Status::ok)
+  mut3r::StreamOptions ref_opt = sopt;  // the reference at full precision, whatever --attention says
+  ref_opt.attention = mut3r::AttentionPrecision::f32;
+  if (!o.compare.empty() && ref_stream.create(ref_model, ref_opt, &err) != mut3r::Status::ok)
     run_error("cannot create a " + std::to_string(W) + "x" + std::to_string(H) +
               " stream of the reference model: " + err);
 
@@ -794,7 +808,14 @@ int run(const Options& o) {
     if (!o.compare.empty())
       fprintf(stderr, "  reference step   mean %8.1f ms  min %8.1f ms  max %8.1f ms\n",
               st_ref.mean(), st_ref.min, st_ref.max);
-    fprintf(stderr, "  kernels %s, %d threads\n", mut3r::kernels::isa_name(), mut3r::kernels::max_threads());
+    const char* bf16_path = mut3r::kernels::attention_bf16_path();
+    const std::string bf16 = std::string("bf16 (") + (bf16_path ? bf16_path : "rounded fp32 operands") + ")";
+    fprintf(stderr, "  kernels %s, %d threads, attention products %s\n", mut3r::kernels::isa_name(),
+            mut3r::kernels::max_threads(),
+            o.attention == mut3r::AttentionPrecision::f32    ? "f32"
+            : o.attention == mut3r::AttentionPrecision::bf16 ? bf16.c_str()
+            : bf16_path ? (bf16 + " after Q8_0 projections, else f32").c_str()
+                        : "f32 (auto: no bf16 dot product here)");
     fprintf(stderr, "  arena %zu bytes (%.1f MiB), weights %zu bytes, peak RSS %.1f MiB\n",
             stream.arena_bytes(), double(stream.arena_bytes()) / (1024.0 * 1024.0),
             model.weight_bytes(), peak_rss_mib());

@@ -2,7 +2,7 @@
 //
 //   bench_stream MODEL.gguf [--size WxH] [--camera WxH] [--frames N] [--threads T]
 //                [--warmup W] [--modes ungated,two-pass,streaming] [--interleave] [--per-frame]
-//                [--outputs self,world,rgb,motion]
+//                [--outputs self,world,rgb,motion] [--attention auto|f32|bf16]
 //
 // Each frame is a synthetic 8-bit RGB camera image (default 640x480: a gradient, a texture and
 // a square that moves from frame to frame), preprocessed by mut3r::Preprocessor to the model
@@ -49,6 +49,7 @@ void usage(std::FILE* f) {
                "usage: bench_stream MODEL.gguf [--size WxH] [--camera WxH] [--frames N]\n"
                "                    [--threads T] [--warmup W] [--modes LIST] [--interleave]\n"
                "                    [--per-frame] [--outputs LIST] [--weights map|read]\n"
+               "                    [--attention auto|f32|bf16]\n"
                "\n"
                "  --size WxH     model input (default: the camera image preprocessed at the\n"
                "                 model's training size: 224x224 or 512x384)\n"
@@ -63,7 +64,9 @@ void usage(std::FILE* f) {
                "  --outputs LIST the maps the streams compute: comma-separated self, world,\n"
                "                 rgb, motion (default all; pose and state always run)\n"
                "  --weights HOW  map (default): the file mapped; read: read into memory\n"
-               "                 (mut3r::WeightStorage)\n");
+               "                 (mut3r::WeightStorage)\n"
+               "  --attention P  precision of the attention products (default auto:\n"
+               "                 mut3r::AttentionPrecision)\n");
 }
 
 bool parse_size(const char* s, int* w, int* h) {
@@ -192,6 +195,7 @@ int main(int argc, char** argv) {
   bool per_frame = false, interleave = false;
   mut3r::WeightStorage storage = mut3r::WeightStorage::map;
   unsigned outputs = mut3r::output_all;
+  mut3r::AttentionPrecision attention = mut3r::AttentionPrecision::automatic;
   std::vector<const Mode*> modes;
   for (int i = 1; i < argc; ++i) {
     const char* a = argv[i];
@@ -216,6 +220,9 @@ int main(int argc, char** argv) {
       if (v && !std::strcmp(v, "map")) storage = mut3r::WeightStorage::map;
       else if (v && !std::strcmp(v, "read")) storage = mut3r::WeightStorage::read;
       else return usage(stderr), 2;
+    } else if (!std::strcmp(a, "--attention")) {
+      const char* v = val();
+      if (!v || !mut3r::attention_precision_from_name(v, &attention)) return usage(stderr), 2;
     } else if (!std::strcmp(a, "--interleave")) {
       interleave = true;
     } else if (!std::strcmp(a, "--outputs")) {
@@ -278,6 +285,12 @@ int main(int argc, char** argv) {
   const std::string isa = mut3r::kernels::isa_name();
   std::printf("kernels: %s%s\n", isa.c_str(),
               isa == "generic" ? " (the portable scalar reference, kernels/*_generic.cpp)" : "");
+  const char* bf16_path = mut3r::kernels::attention_bf16_path();
+  std::printf("attention products: %s (bf16 dot product: %s)\n",
+              attention == mut3r::AttentionPrecision::f32    ? "f32"
+              : attention == mut3r::AttentionPrecision::bf16 ? "bf16"
+                                                             : "auto (bf16 after Q8_0 projections where the CPU has a bf16 dot product)",
+              bf16_path ? bf16_path : "none");
   std::printf("OpenMP waiting: OMP_WAIT_POLICY=%s GOMP_SPINCOUNT=%s\n", env_or_unset("OMP_WAIT_POLICY"),
               env_or_unset("GOMP_SPINCOUNT"));
   std::printf("load average at start: %s\n", load_average().c_str());
@@ -372,6 +385,7 @@ int main(int argc, char** argv) {
     opt.gate.enabled = md->enabled;
     opt.gate.mode = md->mode;
     opt.outputs = outputs;
+    opt.attention = attention;
     streams[m].reset(new mut3r::Stream);
     if (streams[m]->create(model, opt, &err) != mut3r::Status::ok) {
       std::fprintf(stderr, "bench_stream: %s: %s\n", md->name, err.c_str());

@@ -30,6 +30,10 @@ static_assert(MUT3R_UNSUPPORTED == int(mut3r::Status::unsupported), "status valu
 static_assert(MUT3R_HEAD_LINEAR == int(mut3r::HeadType::linear), "head values");
 static_assert(MUT3R_HEAD_DPT == int(mut3r::HeadType::dpt), "head values");
 static_assert(MUT3R_GATE_TWO_PASS == int(mut3r::GateMode::two_pass), "gate values");
+static_assert(MUT3R_ATTENTION_AUTO == int(mut3r::AttentionPrecision::automatic) &&
+                  MUT3R_ATTENTION_F32 == int(mut3r::AttentionPrecision::f32) &&
+                  MUT3R_ATTENTION_BF16 == int(mut3r::AttentionPrecision::bf16),
+              "attention values");
 static_assert(MUT3R_GATE_STREAMING == int(mut3r::GateMode::streaming), "gate values");
 static_assert(MUT3R_OUTPUT_SELF == mut3r::output_self, "output values");
 static_assert(MUT3R_OUTPUT_WORLD == mut3r::output_world, "output values");
@@ -110,6 +114,7 @@ mut3r::StreamOptions to_options(const mut3r_stream_options& o) {
   opt.gate.gate_state = o.gate_state != 0;
   opt.gate.gate_img = o.gate_img != 0;
   opt.gate.score_override = o.gate_score_override;
+  opt.attention = static_cast<mut3r::AttentionPrecision>(o.attention);
   return opt;
 }
 
@@ -128,6 +133,9 @@ int check_options(const mut3r_stream_options* opt) {
     return invalid("stream options: arena_size given without an arena");
   if (opt->gate && opt->gate_mode != MUT3R_GATE_TWO_PASS && opt->gate_mode != MUT3R_GATE_STREAMING)
     return invalid("stream options: unknown gate_mode");
+  if (opt->attention != MUT3R_ATTENTION_AUTO && opt->attention != MUT3R_ATTENTION_F32 &&
+      opt->attention != MUT3R_ATTENTION_BF16)
+    return invalid("stream options: attention is none of MUT3R_ATTENTION_AUTO, _F32, _BF16");
   return MUT3R_OK;
 }
 
@@ -254,6 +262,7 @@ void mut3r_stream_options_init(mut3r_stream_options* opt) {
   opt->gate_state = g.gate_state ? 1 : 0;
   opt->gate_img = g.gate_img ? 1 : 0;
   opt->gate_score_override = g.score_override;
+  opt->attention = MUT3R_ATTENTION_AUTO;
 }
 
 int mut3r_stream_plan_arena_bytes(const mut3r_model* model, const mut3r_stream_options* opt,

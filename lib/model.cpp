@@ -7,6 +7,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <initializer_list>
 
 #include "kernels.h"
 
@@ -50,9 +51,20 @@ struct Rope {
   bool fp16 = false;               // CroCo encoder: q, k rounded to fp16 around RoPE
 };
 
+// Whether an attention whose q, k and v come from these weights takes bf16 products
+// (AttentionPrecision::automatic: after Q8_0 projections, on a CPU with a bf16 dot product,
+// where the int8 activations already carry more error than bf16 adds).
+bool attention_bf16(const Ctx& c, std::initializer_list<const LinearW*> qkv) {
+  if (c.attention != AttentionPrecision::automatic) return c.attention == AttentionPrecision::bf16;
+  if (!k::attention_bf16_path()) return false;
+  for (const LinearW* w : qkv)
+    if (w->w.type != k::WeightType::q8_0) return false;
+  return true;
+}
+
 void attention(Ctx& c, int n_q, int n_k, int heads, int hd, const float* q, int64_t ldq,
                const float* kk, int64_t ldk, const float* v, int64_t ldv, float* out, int64_t ldo,
-               const AttnGate& g) {
+               const AttnGate& g, bool bf16) {
   float* scratch = c.alloc(k::attention_scratch_floats(n_q, n_k, heads, hd, k::max_threads()));
   if (c.plan()) return;
   k::AttentionArgs a;
@@ -64,6 +76,7 @@ void attention(Ctx& c, int n_q, int n_k, int heads, int hd, const float* q, int6
   a.pair_beta = g.beta;
   a.row_scale = g.row_scale;
   a.key_prob_sum = g.key_prob_sum;
+  a.bf16 = bf16;
   a.scratch = scratch;
   k::attention(a);
 }
@@ -85,7 +98,8 @@ void self_attention_forward(Ctx& c, float* x, const float* xn, int n, const Attn
   rope(c, qkv, n, 3 * C, heads, hd, pos, fp16);      // q
   rope(c, qkv + C, n, 3 * C, heads, hd, pos, fp16);  // k
   if (tag) c.report(tag, 0, qkv, size_t(n) * 3 * C);
-  attention(c, n, n, heads, hd, qkv, 3 * C, qkv + C, 3 * C, qkv + 2 * C, 3 * C, o, C, g);
+  attention(c, n, n, heads, hd, qkv, 3 * C, qkv + C, 3 * C, qkv + 2 * C, 3 * C, o, C, g,
+            attention_bf16(c, {&W.qkv}));
   linear(c, o, n, C, W.proj, x, C, k::Epilogue::residual);
 }
 
@@ -107,7 +121,7 @@ void cross_attention_forward(Ctx& c, float* x, const float* xn, int nx, const fl
   rope(c, kk, ny, C, heads, hd, r.k_pos, false);
   if (tag_q) c.report(tag_q, 0, q, size_t(nx) * C);
   if (tag_k) c.report(tag_k, 0, kk, size_t(ny) * C);
-  attention(c, nx, ny, heads, hd, q, C, kk, C, v, C, o, C, g);
+  attention(c, nx, ny, heads, hd, q, C, kk, C, v, C, o, C, g, attention_bf16(c, {&W.q, &W.k, &W.v}));
   linear(c, o, nx, C, W.proj, x, C, k::Epilogue::residual);
 }
 

@@ -61,6 +61,7 @@ struct Ctx {
   const ModelWeights& w;
   GateParams gate;
   unsigned outputs = output_all;  // OutputFlags: the maps this stream computes
+  AttentionPrecision attention = AttentionPrecision::f32;
   TapFn tap = nullptr;
   void* tap_user = nullptr;
   int H = 0, W = 0;        // pixels

@@ -94,6 +94,7 @@ struct Stream::Impl {
   Ctx ctx() {
     Ctx c{arena, *cfg, *weights, resolve_gate(opt.gate, *cfg)};
     c.outputs = opt.outputs;
+    c.attention = opt.attention;
     c.tap = opt.tap;
     c.tap_user = opt.tap_user;
     c.H = opt.height;
@@ -122,6 +123,9 @@ Status check_options(const ModelConfig& cfg, const StreamOptions& opt, std::stri
   if (opt.outputs & ~unsigned(output_all))
     return fail(err, Status::invalid_argument,
                 "outputs has bits that name no output: " + std::to_string(opt.outputs));
+  if (int(opt.attention) < 0 || int(opt.attention) > int(AttentionPrecision::bf16))
+    return fail(err, Status::invalid_argument,
+                "attention precision " + std::to_string(int(opt.attention)) + " is none of auto, f32, bf16");
   const GateOptions& g = opt.gate;
   const int D = cfg.dec_depth;
   const GateParams gp = resolve_gate(g, cfg);
@@ -167,6 +171,14 @@ size_t plan_bytes(Stream::Impl& im, size_t* persistent) {
 }
 
 }  // namespace
+
+bool attention_precision_from_name(const std::string& name, AttentionPrecision* out) {
+  if (name == "auto") *out = AttentionPrecision::automatic;
+  else if (name == "f32") *out = AttentionPrecision::f32;
+  else if (name == "bf16") *out = AttentionPrecision::bf16;
+  else return false;
+  return true;
+}
 
 unsigned output_flag(const std::string& name) {
   if (name == "self") return output_self;

@@ -417,6 +417,7 @@ TEST_CASE("cli: help and usage errors") {
   check_error(bad_name, 2, "unknown output 'bogus'");
   CHECK(bad_name.err.find("self, world, rgb, pose, motion") != std::string::npos);
   check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs", "Self", "f.png"}, d), 2, "'Self'");
+  check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--attention", "fp16", "f.png"}, d), 2, "'fp16'");
   check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs", "", "f.png"}, d), 2, "empty name");
   check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs=self,,pose", "f.png"}, d), 2, "empty name");
   check_error(run_edge({"-m", "x.gguf", "-o", d + "/o", "--outputs", "self,world", "f.png"}, d), 2, "--npy");
@@ -610,6 +611,30 @@ TEST_CASE("cli: explicit frame list, --size, --quiet, --weights read, nested new
   const size_t ev = ply.find("element vertex ");
   REQUIRE(ev != std::string::npos);
   CHECK(strtoull(ply.c_str() + ev + 15, nullptr, 10) == 6ull * 80 * 48);
+}
+
+TEST_CASE("cli: --attention bf16 and f32: the precision printed, outputs near the original's") {
+  const std::string model = "tiny-linear";
+  REQUIRE_MESSAGE(exists(gguf(model)), "run convert_golden_models first");
+  for (const char* att : {"bf16", "f32"}) {
+    CAPTURE(att);
+    const std::string d = fresh_dir(std::string("attention-") + att);
+    std::vector<std::string> args = {"-m", gguf(model), "-o", d + "/out", "--no-gate", "--npy",
+                                     "--threads", "1", "--attention", att};
+    for (int t = 0; t < 2; t++) args.push_back(golden(model) + "/frames/frame_" + idx3(t) + ".png");
+    Run r = run_edge(args, d);
+    REQUIRE_MESSAGE(r.exited, describe(r));
+    REQUIRE_MESSAGE(r.code == 0, describe(r));
+    CHECK(r.err.find(std::string("attention products ") + att) != std::string::npos);
+    for (int t = 0; t < 2; t++) {
+      mut3r::NpyArray own = load_npy(d + "/out/" + idx3(t) + "_pts3d_in_self_view.npy");
+      mut3r::NpyArray ref = load_npy(golden(model) + "/out/" + idx3(t) + "_pts3d_in_self_view.npy");
+      REQUIRE(own.shape == ref.shape);
+      const float dev = max_diff(own.data, ref.data) / max_abs(ref.data);
+      if (std::string(att) == "f32") CHECK(dev <= 2e-4f);
+      else CHECK((dev > 2e-4f && dev <= 1e-2f));  // bf16's own error (docs/quantization.md)
+    }
+  }
 }
 
 TEST_CASE("cli: --compare against a reference model") {

@@ -438,6 +438,7 @@ TEST_CASE("C API: null pointers are invalid_argument, never a crash") {
   CHECK(opt.gate_self == 1);
   CHECK(opt.gate_state == 1);
   CHECK(opt.gate_img == 1);
+  CHECK(opt.attention == MUT3R_ATTENTION_AUTO);
   CHECK(opt.gate_score_override == nullptr);
   opt.width = 64;
   opt.height = 48;
@@ -775,6 +776,12 @@ TEST_CASE("C API: a golden model through the C interface") {
   badg.gate_layer_begin = 0;
   badg.gate_layer_end = 99;
   CHECK(mut3r_stream_create(m, &badg, &s) == MUT3R_INVALID_ARGUMENT);
+  for (int bad : {-1, 3}) {  // no such attention precision
+    badg = gopt;
+    badg.attention = bad;
+    CHECK(mut3r_stream_create(m, &badg, &s) == MUT3R_INVALID_ARGUMENT);
+    CHECK(std::string(mut3r_last_error()).find("attention") != std::string::npos);
+  }
   s = nullptr;
   rc = mut3r_stream_create(m, &gopt, &s);
   REQUIRE_MESSAGE(rc == MUT3R_OK, mut3r_last_error());

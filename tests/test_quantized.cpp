@@ -40,7 +40,8 @@ struct RunErrors {
 };
 
 // Runs the six golden frames (plain CUT3R) of `model_name` on the GGUF at `path`.
-RunErrors run_against_golden(const std::string& model_name, const std::string& path) {
+RunErrors run_against_golden(const std::string& model_name, const std::string& path,
+                             mut3r::AttentionPrecision attention = mut3r::AttentionPrecision::automatic) {
   const std::string dir = test::golden(model_name);
   mut3r::Model model;
   std::string err;
@@ -51,6 +52,7 @@ RunErrors run_against_golden(const std::string& model_name, const std::string& p
   opt.height = int(img0.shape[2]);
   opt.width = int(img0.shape[3]);
   opt.gate.enabled = false;
+  opt.attention = attention;
   mut3r::Stream stream;
   REQUIRE_MESSAGE(stream.create(model, opt, &err) == mut3r::Status::ok, err);
   for (int t = 0; t < 6; t++) {
@@ -113,18 +115,32 @@ TEST_CASE("quantized golden models: f16 within 5e-3 of the f32 outputs, every fr
   }
 }
 
-TEST_CASE("quantized golden models: q8_0 mean relative error within limits, every frame") {
+TEST_CASE("quantized golden models: q8_0 mean relative error within limits, every frame, f32 and bf16 attention") {
+  using P = mut3r::AttentionPrecision;
   for (const char* m : {"tiny-linear", "tiny-dpt"}) {
     CAPTURE(m);
-    const RunErrors e = run_against_golden(m, model_path(m, "q8_0"));
-    print(std::string(m) + " q8_0", e);
-    CHECK(e.pts_self.mean_rel() <= 2e-1);
-    CHECK(e.pts_other.mean_rel() <= 2e-1);
-    CHECK(e.conf_self.mean_rel() <= 5e-2);
-    CHECK(e.conf_other.mean_rel() <= 5e-2);
-    CHECK(e.pose.max_abs <= 6e-2);
-    // Quantization does change the outputs (the int8 path ran, not a silent f32 fallback).
-    CHECK(e.pts_self.mean_rel() > 1e-4);
+    // auto: bf16 products where the CPU has a bf16 dot product; forced each way as well.
+    for (P att : {P::automatic, P::f32, P::bf16}) {
+      CAPTURE(int(att));
+      const RunErrors e = run_against_golden(m, model_path(m, "q8_0"), att);
+      print(std::string(m) + (att == P::f32 ? " q8_0 f32 att" : att == P::bf16 ? " q8_0 bf16 att" : " q8_0"), e);
+      CHECK(e.pts_self.mean_rel() <= 2e-1);
+      CHECK(e.pts_other.mean_rel() <= 2e-1);
+      CHECK(e.conf_self.mean_rel() <= 5e-2);
+      CHECK(e.conf_other.mean_rel() <= 5e-2);
+      CHECK(e.pose.max_abs <= 6e-2);
+      // Quantization does change the outputs (the int8 path ran, not a silent f32 fallback).
+      CHECK(e.pts_self.mean_rel() > 1e-4);
+    }
+    // bf16 attention on the f32 weights: its own error, an order of magnitude under the
+    // int8 path's (and it is there: the f32 products are closer still).
+    const RunErrors eb = run_against_golden(m, model_path(m, ""), P::bf16);
+    const RunErrors ef = run_against_golden(m, model_path(m, ""), P::f32);
+    const RunErrors eq = run_against_golden(m, model_path(m, "q8_0"), P::f32);
+    print(std::string(m) + " f32 bf16 att", eb);
+    CHECK(eb.pts_self.mean_rel() < 0.1 * eq.pts_self.mean_rel());
+    CHECK(eb.conf_self.mean_rel() < 0.1 * eq.conf_self.mean_rel());
+    CHECK(ef.pts_self.mean_rel() < eb.pts_self.mean_rel());
   }
 }
 

@@ -101,6 +101,18 @@ enum OutputFlags : unsigned {
 // The flag named "self", "world", "rgb" or "motion" (the names of mut3r_edge --outputs), or 0.
 unsigned output_flag(const std::string& name);
 
+// Precision of the attention products q k^T and p v (StreamOptions::attention). Scores,
+// softmax, its sums and the MUT3R probe are fp32 in every mode.
+enum class AttentionPrecision : int {
+  automatic = 0,  // bf16 where q, k and v come from Q8_0 weights and the CPU has a bf16 dot
+                  // product (kernels::attention_bf16_path()), f32 elsewhere
+  f32 = 1,        // fp32 products everywhere
+  bf16 = 2,       // bf16 operands, fp32 sums, everywhere (a CPU without a bf16 dot product
+                  // rounds fp32 operands: same values, no faster)
+};
+// The precision named "auto", "f32" or "bf16" (mut3r_edge --attention); false if none.
+bool attention_precision_from_name(const std::string& name, AttentionPrecision* out);
+
 struct StreamOptions {
   int width = 0;    // fixed input size in pixels, multiples of the patch size
   int height = 0;
@@ -108,6 +120,7 @@ struct StreamOptions {
   // model may be stepped at once from different threads, each with its own count.
   int threads = 0;
   unsigned outputs = output_all;  // OutputFlags; 0: pose and state only
+  AttentionPrecision attention = AttentionPrecision::automatic;
   // Optional caller-owned arena (aligned to 64 bytes); if null, the stream allocates one at
   // create(). Use Stream::plan_arena_bytes to size it.
   void* arena = nullptr;

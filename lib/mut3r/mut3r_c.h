@@ -58,6 +58,12 @@ extern "C" {
 #define MUT3R_OUTPUT_MOTION 8u /* motion */
 #define MUT3R_OUTPUT_ALL 15u
 
+/* Precision of the attention products (mut3r_stream_options.attention;
+   mut3r::AttentionPrecision). Scores, softmax and sums are fp32 in every mode. */
+#define MUT3R_ATTENTION_AUTO 0 /* bf16 after Q8_0 projections on a CPU with a bf16 dot product */
+#define MUT3R_ATTENTION_F32 1  /* fp32 products everywhere */
+#define MUT3R_ATTENTION_BF16 2 /* bf16 operands, fp32 sums, everywhere */
+
 /* Head types (mut3r::HeadType). */
 #define MUT3R_HEAD_LINEAR 0
 #define MUT3R_HEAD_DPT 1
@@ -104,6 +110,7 @@ typedef struct mut3r_stream_options {
   /* Optional [grid_h * grid_w] score used instead of the probe's for every frame; must stay
      valid while the stream lives. NULL: computed (default). */
   const float* gate_score_override;
+  int attention; /* MUT3R_ATTENTION_AUTO (default, and a zeroed struct), _F32 or _BF16 */
 } mut3r_stream_options;
 
 /* One frame's outputs. The arrays point into the stream's arena and stay valid until the

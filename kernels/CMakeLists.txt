@@ -50,6 +50,8 @@ if(MUT3R_SIMD)
   elseif(_proc MATCHES "^(aarch64|arm64)$")
     mut3r_variant(NEON isa_arm_neon.cpp -march=armv8-a)
     mut3r_variant(NEON_DOTPROD isa_arm_neon_dotprod.cpp -march=armv8.2-a+dotprod)
+    # Both variants' bf16 attention, for CPUs with the BF16 extension.
+    mut3r_variant(NEON_BF16 attention_arm_neon_bf16.cpp -march=armv8.2-a+bf16)
   elseif(_proc MATCHES "^arm")
     mut3r_variant(NEON isa_arm_neon.cpp -mfpu=neon-vfpv4 -mfp16-format=ieee)
   endif()

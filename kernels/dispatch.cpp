@@ -37,6 +37,9 @@ const IsaTable* isa_table_avx512() { return nullptr; }
 #ifndef MUT3R_HAVE_AVX512BF16
 void (*attention_avx512bf16())(const AttentionArgs& a) { return nullptr; }
 #endif
+#ifndef MUT3R_HAVE_NEON_BF16
+void (*attention_neon_bf16())(const AttentionArgs& a) { return nullptr; }
+#endif
 #ifndef MUT3R_HAVE_NEON
 const IsaTable* isa_table_neon() { return nullptr; }
 #endif
@@ -155,6 +158,7 @@ CpuFeatures detect() {
   f.neon = (hw >> 1) & 1;      // HWCAP_ASIMD
   f.vfpv4 = f.neon;
   f.asimddp = (hw >> 20) & 1;  // HWCAP_ASIMDDP
+  f.bf16 = (getauxval(AT_HWCAP2) >> 14) & 1;  // HWCAP2_BF16
 #else
   f.neon = (hw >> 12) & 1;   // HWCAP_NEON
   f.vfpv4 = (hw >> 16) & 1;  // HWCAP_VFPv4 (fused multiply-add, half conversions)
@@ -278,7 +282,7 @@ const char* cpu_features() {
         {f.avx2, "avx2"},         {f.fma, "fma"},           {f.f16c, "f16c"},
         {f.avx512f, "avx512f"},   {f.avx512bw, "avx512bw"}, {f.avx512dq, "avx512dq"},
         {f.avx512vl, "avx512vl"}, {f.avx512vnni, "avx512vnni"}, {f.avx512bf16, "avx512bf16"}, {f.avxvnni, "avxvnni"},
-        {f.neon, "neon"},         {f.vfpv4, "vfpv4"},       {f.asimddp, "asimddp"},
+        {f.neon, "neon"},         {f.vfpv4, "vfpv4"},       {f.asimddp, "asimddp"}, {f.bf16, "bf16"},
     };
     buf[0] = 0;
     for (const auto& e : all) {

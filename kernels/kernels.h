@@ -92,8 +92,8 @@ struct AttentionArgs {
 };
 size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int n_threads);
 void attention(const AttentionArgs& a);
-// The active variant's bf16 dot product for AttentionArgs::bf16 ("avx512-bf16"), or nullptr
-// when it has none (bf16 then runs as roundings of fp32 operands: no faster than fp32).
+// The active variant's bf16 dot product for AttentionArgs::bf16 ("avx512-bf16", "neon-bf16"),
+// or nullptr when it has none (bf16 then runs as roundings of fp32 operands: no faster).
 const char* attention_bf16_path();
 
 // --- normalisation and activations --------------------------------------------------------

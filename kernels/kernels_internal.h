@@ -329,13 +329,16 @@ const IsaTable* isa_table_neon_dotprod();
 // The avx512 variant's attention on AVX-512 BF16 (its own source, attention_x86_avx512bf16.cpp,
 // compiled with -mavx512bf16), or nullptr when this build or CPU has none.
 void (*attention_avx512bf16())(const AttentionArgs& a);
+// The same for the aarch64 variants on the BF16 extension (attention_arm_neon_bf16.cpp,
+// -march=armv8.2-a+bf16).
+void (*attention_neon_bf16())(const AttentionArgs& a);
 
 // CPU feature bits the dispatcher detected (x86: cpuid/xgetbv; Linux ARM: getauxval).
 struct CpuFeatures {
   bool avx2 = false, fma = false, f16c = false, avx512f = false, avx512bw = false,
        avx512dq = false, avx512vl = false, avx512vnni = false, avx512bf16 = false,
        avxvnni = false;
-  bool neon = false, vfpv4 = false, asimddp = false;
+  bool neon = false, vfpv4 = false, asimddp = false, bf16 = false;
 };
 const CpuFeatures& cpu();
 

@@ -86,9 +86,18 @@ TEST_CASE("kernel variants: the one chosen, the ones this CPU runs") {
   }
   CHECK(!isas().empty());
   CHECK(isas().front() == "generic");
-  // The bf16 dot product for AttentionArgs::bf16: AVX-512 BF16 in the avx512 variant only.
+  // The bf16 dot product for AttentionArgs::bf16: AVX-512 BF16 in the avx512 variant, the BF16
+  // extension in the aarch64 ones.
   std::printf("kernels: bf16 attention: %s\n", k::attention_bf16_path() ? k::attention_bf16_path() : "none");
-  CHECK((k::attention_bf16_path() != nullptr) == (std::string(k::isa_name()) == "avx512" && k::cpu().avx512bf16));
+  const std::string isa = k::isa_name();
+  const bool aarch64_isa =
+#if defined(__aarch64__)
+      isa == "neon" || isa == "neon-dotprod";
+#else
+      false;
+#endif
+  CHECK((k::attention_bf16_path() != nullptr) ==
+        ((isa == "avx512" && k::cpu().avx512bf16) || (aarch64_isa && k::cpu().bf16)));
   // Errors are reported, never a crash, and leave the variant in place.
   const std::string before = k::isa_name();
   const char* err = nullptr;

@@ -86,12 +86,27 @@ void rope(Ctx& c, float* x, int64_t n, int64_t ld, int heads, int hd, const int3
   k::rope2d(x, n, ld, heads, hd, pos, c.cfg.rope_base, c.cfg.rope_f0, fp16);
 }
 
+// Attention over a single key gives every query that key's value (its softmax weight is
+// exactly 1), so q and k need not be computed: the pose retriever's read (one token attending
+// to itself) and write (the memory attending to one token). Not with a gate (a row scale or the
+// probe's sums would see it) or a tap on q / k.
+bool single_key(int n_k, const AttnGate& g) {
+  return n_k == 1 && !g.key_bias && !g.pair_g && !g.row_scale && !g.key_prob_sum;
+}
+
 // x += proj(Attn(qkv(xn))) over n tokens.
 void self_attention_forward(Ctx& c, float* x, const float* xn, int n, const AttnW& W, int heads,
                             const int32_t* pos, bool fp16, const AttnGate& g, const char* tag) {
   ArenaScope scope(c.arena);
   const int C = int(W.proj.out());
   const int hd = C / heads;
+  if (single_key(n, g) && !tag) {  // x += proj(v(xn)): the last third of the qkv rows
+    const LinearW wv{k::matrix_rows(W.qkv.w, 2 * C, C), W.qkv.b ? W.qkv.b + 2 * C : nullptr};
+    float* v = c.alloc(size_t(C));
+    linear(c, xn, 1, C, wv, v, C);
+    linear(c, v, 1, C, W.proj, x, C, k::Epilogue::residual);
+    return;
+  }
   float* qkv = c.alloc(size_t(n) * 3 * C);
   float* o = c.alloc(size_t(n) * C);
   linear(c, xn, n, C, W.qkv, qkv, 3 * C);
@@ -110,6 +125,16 @@ void cross_attention_forward(Ctx& c, float* x, const float* xn, int nx, const fl
   ArenaScope scope(c.arena);
   const int C = int(W.proj.out());
   const int hd = C / heads;
+  if (single_key(ny, g) && !tag_q && !tag_k) {  // every row of x += proj(v(yn)), computed once
+    float* v = c.alloc(size_t(C));
+    float* o = c.alloc(size_t(C));
+    linear(c, yn, 1, C, W.v, v, C);
+    linear(c, v, 1, C, W.proj, o, C);
+    if (!c.plan())
+      for (int i = 0; i < nx; i++)
+        for (int j = 0; j < C; j++) x[size_t(i) * C + j] += o[j];
+    return;
+  }
   float* q = c.alloc(size_t(nx) * C);
   float* kk = c.alloc(size_t(ny) * C);
   float* v = c.alloc(size_t(ny) * C);

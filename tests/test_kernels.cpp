@@ -581,7 +581,7 @@ k::AttentionArgs packed_self_attention(const std::vector<float>& qkv, int n, int
 }
 }  // namespace
 
-TEST_CASE("attention: the same bits on 1, 2 and 3 threads, with the probe's per-key sums, every variant") {
+TEST_CASE("attention: the same bits on 1, 2 and 3 threads, with the probe's per-key sums, every variant, f32 and bf16 products") {
   // Each query row is computed the same way whoever runs it, and the probe's sums are kept per
   // fixed chunk of items and added in chunk order (at least 32 chunks): no bit depends on the
   // thread count or on which thread ran what. 197 queries and 4 heads: 132 items on AVX-512.
@@ -589,16 +589,21 @@ TEST_CASE("attention: the same bits on 1, 2 and 3 threads, with the probe's per-
     const int n = 197, heads = 4, hd = 64, C = heads * hd;
     const auto qkv = randn(size_t(n) * 3 * C, 95);
     const int before = k::max_threads();
-    std::vector<float> o1, p1;
-    for (int t : {1, 2, 3}) {
-      CAPTURE(t);
-      k::set_threads(t);
-      std::vector<float> o(size_t(n) * C), p(size_t(n), 0.0f);
-      std::vector<float> scratch(k::attention_scratch_floats(n, n, heads, hd, k::max_threads()));
-      k::attention(packed_self_attention(qkv, n, heads, hd, 0.125f, scratch.data(), o.data(), p.data()));
-      if (o1.empty()) { o1 = o; p1 = p; }
-      CHECK(std::memcmp(o.data(), o1.data(), o.size() * 4) == 0);
-      CHECK(std::memcmp(p.data(), p1.data(), p.size() * 4) == 0);
+    for (bool bf16 : {false, true}) {
+      CAPTURE(bf16);
+      std::vector<float> o1, p1;
+      for (int t : {1, 2, 3}) {
+        CAPTURE(t);
+        k::set_threads(t);
+        std::vector<float> o(size_t(n) * C), p(size_t(n), 0.0f);
+        std::vector<float> scratch(k::attention_scratch_floats(n, n, heads, hd, k::max_threads()));
+        k::AttentionArgs a = packed_self_attention(qkv, n, heads, hd, 0.125f, scratch.data(), o.data(), p.data());
+        a.bf16 = bf16;
+        k::attention(a);
+        if (o1.empty()) { o1 = o; p1 = p; }
+        CHECK(std::memcmp(o.data(), o1.data(), o.size() * 4) == 0);
+        CHECK(std::memcmp(p.data(), p1.data(), p.size() * 4) == 0);
+      }
     }
     k::set_threads(before);
   });

@@ -36,14 +36,6 @@ constexpr int kQ8_0BlockBytes = 34;
 void encode_f16(const float* x, int64_t n, uint16_t* out);
 void encode_q8_0(const float* x, int64_t n, void* out);  // n must be a multiple of 32
 
-// Rows [r0, r0 + n) of m as a matrix of their own (a view into m's data, no copy).
-inline Matrix matrix_rows(const Matrix& m, int64_t r0, int64_t n) {
-  const int64_t row_bytes = m.type == WeightType::f32   ? m.cols * 4
-                            : m.type == WeightType::f16 ? m.cols * 2
-                                                        : m.cols / kQ8_0BlockValues * kQ8_0BlockBytes;
-  return Matrix{m.type, static_cast<const uint8_t*>(m.data) + r0 * row_bytes, n, m.cols};
-}
-
 // --- matmul -------------------------------------------------------------------------------
 
 enum class Epilogue : int {

@@ -101,9 +101,8 @@ void self_attention_forward(Ctx& c, float* x, const float* xn, int n, const Attn
   const int C = int(W.proj.out());
   const int hd = C / heads;
   if (single_key(n, g) && !tag) {  // x += proj(v(xn)): the last third of the qkv rows
-    const LinearW wv{k::matrix_rows(W.qkv.w, 2 * C, C), W.qkv.b ? W.qkv.b + 2 * C : nullptr};
     float* v = c.alloc(size_t(C));
-    linear(c, xn, 1, C, wv, v, C);
+    linear(c, xn, 1, C, W.qkv.rows(2 * C, C), v, C);
     linear(c, v, 1, C, W.proj, x, C, k::Epilogue::residual);
     return;
   }

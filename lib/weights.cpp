@@ -8,6 +8,13 @@
 #include "gguf.h"
 
 namespace mut3r {
+
+LinearW LinearW::rows(int64_t r0, int64_t n) const {
+  // WeightType's values are GGML's type ids, so GGUF's row size is the matrix's.
+  const size_t row = ggml_row_bytes(static_cast<GgmlType>(w.type), w.cols);
+  return LinearW{kernels::Matrix{w.type, static_cast<const uint8_t*>(w.data) + size_t(r0) * row, n, w.cols},
+                 b ? b + r0 : nullptr};
+}
 namespace {
 
 using TensorLookup = std::function<const GgufTensor*(const std::string& name)>;

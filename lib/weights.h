@@ -18,6 +18,8 @@ struct LinearW {
   const float* b = nullptr;    // [out] or null
   int64_t out() const { return w.rows; }
   int64_t in() const { return w.cols; }
+  // Outputs [r0, r0 + n) alone: those rows of the matrix and of the bias (a view, no copy).
+  LinearW rows(int64_t r0, int64_t n) const;
 };
 struct NormW {
   const float* w = nullptr;

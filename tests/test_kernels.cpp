@@ -440,24 +440,6 @@ TEST_CASE("linear: Q8_0 weights on random activations, with and without scratch,
   });
 }
 
-TEST_CASE("matrix_rows: a view of some rows multiplies as those rows of the whole, every weight type") {
-  const int K = 96, N = 40, r0 = 24, n = 9;
-  const auto w = randn(size_t(N) * K, 71), x = randn(size_t(K), 72);
-  std::vector<uint16_t> wh(w.size());
-  k::encode_f16(w.data(), int64_t(w.size()), wh.data());
-  std::vector<uint8_t> wq(w.size() / 32 * 34);
-  k::encode_q8_0(w.data(), int64_t(w.size()), wq.data());
-  const k::Matrix full[] = {{k::WeightType::f32, w.data(), N, K}, {k::WeightType::f16, wh.data(), N, K},
-                            {k::WeightType::q8_0, wq.data(), N, K}};
-  for (const k::Matrix& m : full) {
-    CAPTURE(int(m.type));
-    std::vector<float> all(static_cast<size_t>(N)), part(static_cast<size_t>(n));
-    k::linear(x.data(), 1, K, m, nullptr, all.data(), N);
-    k::linear(x.data(), 1, K, k::matrix_rows(m, r0, n), nullptr, part.data(), n);
-    CHECK(std::memcmp(part.data(), all.data() + r0, sizeof(float) * n) == 0);
-  }
-}
-
 TEST_CASE("linear f32 / f16: the same bits on any thread count, every variant") {
   // Threads split the columns in whole vectors; each output is computed the same way whatever
   // the split (narrow panels at the ends of the ranges included).

@@ -16,6 +16,7 @@
 #include "mut3r/compare.h"
 #include "mut3r/mut3r.h"
 #include "test_util.h"
+#include "weights.h"
 
 namespace {
 
@@ -292,6 +293,32 @@ struct TinyDptRewrite {
 };
 
 }  // namespace
+
+TEST_CASE("LinearW::rows: a view of some outputs multiplies as those outputs of the whole, every weight type") {
+  namespace k = mut3r::kernels;
+  const int K = 96, N = 40, r0 = 24, n = 9;
+  std::vector<float> w(size_t(N) * K), x(static_cast<size_t>(K)), bias(static_cast<size_t>(N));
+  for (size_t i = 0; i < w.size(); i++) w[i] = std::sin(0.37f * float(i));
+  for (size_t i = 0; i < x.size(); i++) x[i] = std::cos(0.11f * float(i));
+  for (size_t i = 0; i < bias.size(); i++) bias[i] = 0.01f * float(i);
+  std::vector<uint16_t> wh(w.size());
+  k::encode_f16(w.data(), int64_t(w.size()), wh.data());
+  std::vector<uint8_t> wq(w.size() / 32 * k::kQ8_0BlockBytes);
+  k::encode_q8_0(w.data(), int64_t(w.size()), wq.data());
+  const mut3r::LinearW full[] = {{{k::WeightType::f32, w.data(), N, K}, bias.data()},
+                                 {{k::WeightType::f16, wh.data(), N, K}, bias.data()},
+                                 {{k::WeightType::q8_0, wq.data(), N, K}, bias.data()}};
+  for (const mut3r::LinearW& l : full) {
+    CAPTURE(int(l.w.type));
+    const mut3r::LinearW part = l.rows(r0, n);
+    CHECK(part.out() == n);
+    CHECK(part.in() == K);
+    std::vector<float> all(static_cast<size_t>(N)), some(static_cast<size_t>(n));
+    k::linear(x.data(), 1, K, l.w, l.b, all.data(), N);
+    k::linear(x.data(), 1, K, part.w, part.b, some.data(), n);
+    CHECK(std::memcmp(some.data(), all.data() + r0, sizeof(float) * n) == 0);
+  }
+}
 
 TEST_CASE("engine on any mix: convolution weights stored f16") {
   // The f32 DPT model with every Conv2d weight rewritten as f16: the engine must run it (the

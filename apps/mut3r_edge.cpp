@@ -808,14 +808,8 @@ int run(const Options& o) {
     if (!o.compare.empty())
       fprintf(stderr, "  reference step   mean %8.1f ms  min %8.1f ms  max %8.1f ms\n",
               st_ref.mean(), st_ref.min, st_ref.max);
-    const char* bf16_path = mut3r::kernels::attention_bf16_path();
-    const std::string bf16 = std::string("bf16 (") + (bf16_path ? bf16_path : "rounded fp32 operands") + ")";
     fprintf(stderr, "  kernels %s, %d threads, attention products %s\n", mut3r::kernels::isa_name(),
-            mut3r::kernels::max_threads(),
-            o.attention == mut3r::AttentionPrecision::f32    ? "f32"
-            : o.attention == mut3r::AttentionPrecision::bf16 ? bf16.c_str()
-            : bf16_path ? (bf16 + " after Q8_0 projections, else f32").c_str()
-                        : "f32 (auto: no bf16 dot product here)");
+            mut3r::kernels::max_threads(), mut3r::attention_precision_description(o.attention).c_str());
     fprintf(stderr, "  arena %zu bytes (%.1f MiB), weights %zu bytes, peak RSS %.1f MiB\n",
             stream.arena_bytes(), double(stream.arena_bytes()) / (1024.0 * 1024.0),
             model.weight_bytes(), peak_rss_mib());

@@ -285,12 +285,7 @@ int main(int argc, char** argv) {
   const std::string isa = mut3r::kernels::isa_name();
   std::printf("kernels: %s%s\n", isa.c_str(),
               isa == "generic" ? " (the portable scalar reference, kernels/*_generic.cpp)" : "");
-  const char* bf16_path = mut3r::kernels::attention_bf16_path();
-  std::printf("attention products: %s (bf16 dot product: %s)\n",
-              attention == mut3r::AttentionPrecision::f32    ? "f32"
-              : attention == mut3r::AttentionPrecision::bf16 ? "bf16"
-                                                             : "auto (bf16 after Q8_0 projections where the CPU has a bf16 dot product)",
-              bf16_path ? bf16_path : "none");
+  std::printf("attention products: %s\n", mut3r::attention_precision_description(attention).c_str());
   std::printf("OpenMP waiting: OMP_WAIT_POLICY=%s GOMP_SPINCOUNT=%s\n", env_or_unset("OMP_WAIT_POLICY"),
               env_or_unset("GOMP_SPINCOUNT"));
   std::printf("load average at start: %s\n", load_average().c_str());

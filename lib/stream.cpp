@@ -180,6 +180,17 @@ bool attention_precision_from_name(const std::string& name, AttentionPrecision* 
   return true;
 }
 
+std::string attention_precision_description(AttentionPrecision p) {
+  const char* path = kernels::attention_bf16_path();
+  const std::string bf16 = std::string("bf16 (") + (path ? path : "rounded fp32 operands") + ")";
+  switch (p) {
+    case AttentionPrecision::f32: return "f32";
+    case AttentionPrecision::bf16: return bf16;
+    case AttentionPrecision::automatic: break;
+  }
+  return path ? "auto: " + bf16 + " after Q8_0 projections, else f32" : "auto: f32 (no bf16 dot product here)";
+}
+
 unsigned output_flag(const std::string& name) {
   if (name == "self") return output_self;
   if (name == "world") return output_world;

@@ -613,10 +613,11 @@ TEST_CASE("cli: explicit frame list, --size, --quiet, --weights read, nested new
   CHECK(strtoull(ply.c_str() + ev + 15, nullptr, 10) == 6ull * 80 * 48);
 }
 
-TEST_CASE("cli: --attention bf16 and f32: the precision printed, outputs near the original's") {
+TEST_CASE("cli: --attention bf16, f32 and auto: the precision printed, outputs near the original's") {
+  // auto on f32 weights is f32 on any CPU (bf16 only after Q8_0 projections).
   const std::string model = "tiny-linear";
   REQUIRE_MESSAGE(exists(gguf(model)), "run convert_golden_models first");
-  for (const char* att : {"bf16", "f32"}) {
+  for (const char* att : {"bf16", "f32", "auto"}) {
     CAPTURE(att);
     const std::string d = fresh_dir(std::string("attention-") + att);
     std::vector<std::string> args = {"-m", gguf(model), "-o", d + "/out", "--no-gate", "--npy",
@@ -625,13 +626,14 @@ TEST_CASE("cli: --attention bf16 and f32: the precision printed, outputs near th
     Run r = run_edge(args, d);
     REQUIRE_MESSAGE(r.exited, describe(r));
     REQUIRE_MESSAGE(r.code == 0, describe(r));
-    CHECK(r.err.find(std::string("attention products ") + att) != std::string::npos);
+    const std::string printed = std::string("attention products ") + att + (std::string(att) == "auto" ? ": " : "");
+    CHECK(r.err.find(printed) != std::string::npos);
     for (int t = 0; t < 2; t++) {
       mut3r::NpyArray own = load_npy(d + "/out/" + idx3(t) + "_pts3d_in_self_view.npy");
       mut3r::NpyArray ref = load_npy(golden(model) + "/out/" + idx3(t) + "_pts3d_in_self_view.npy");
       REQUIRE(own.shape == ref.shape);
       const float dev = max_diff(own.data, ref.data) / max_abs(ref.data);
-      if (std::string(att) == "f32") CHECK(dev <= 2e-4f);
+      if (std::string(att) != "bf16") CHECK(dev <= 2e-4f);
       else CHECK((dev > 2e-4f && dev <= 1e-2f));  // bf16's own error (docs/quantization.md)
     }
   }

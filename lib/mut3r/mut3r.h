@@ -112,6 +112,10 @@ enum class AttentionPrecision : int {
 };
 // The precision named "auto", "f32" or "bf16" (mut3r_edge --attention); false if none.
 bool attention_precision_from_name(const std::string& name, AttentionPrecision* out);
+// What that precision runs on this CPU's kernel variant, for logs: "f32", "bf16 (avx512-bf16)",
+// "bf16 (rounded fp32 operands)", "auto: bf16 (avx512-bf16) after Q8_0 projections, else f32"
+// or "auto: f32 (no bf16 dot product here)".
+std::string attention_precision_description(AttentionPrecision p);
 
 struct StreamOptions {
   int width = 0;    // fixed input size in pixels, multiples of the patch size

@@ -81,6 +81,16 @@ std::vector<k::BlockQ8_0> to_q8(const std::vector<float>& w) {
   return q;
 }
 
+// Copies of a weight buffer that together exceed the last-level cache, to be used in turn:
+// each call then reads its weights from memory, as a model's layers do (bench_kernels' other
+// figures reuse one copy, which stays in cache between repetitions).
+std::vector<std::vector<unsigned char>> cold_copies(const void* data, size_t bytes) {
+  constexpr size_t kBeyondCache = size_t(256) << 20;
+  const size_t n = std::max<size_t>(2, (kBeyondCache + bytes - 1) / bytes);
+  const auto* p = static_cast<const unsigned char*>(data);
+  return std::vector<std::vector<unsigned char>>(n, std::vector<unsigned char>(p, p + bytes));
+}
+
 struct Lin { int M, K, N; const char* what; };
 
 // The matmuls of the two CUT3R models: 224 (196 patch tokens, 197 with the pose token) and
@@ -141,7 +151,8 @@ void bench_linear(const char* only) {
     }
   }
   if (want(only, "q8")) {
-    std::printf("\nlinear Q8_0 (int8 path, incl. quantizing x)  ms   GOP/s  x f32  %%int8 peak  with bias\n");
+    std::printf("\nlinear Q8_0 (int8 path, incl. quantizing x)  ms   GOP/s  x f32  %%int8 peak  with bias"
+                "  cold W: ms  GOP/s\n");
     for (const Lin& s : kLinear) {
       const auto x = randn(size_t(s.M) * s.K, 1), w = randn(size_t(s.N) * s.K, 2, 0.05f);
       const auto wq = to_q8(w);
@@ -158,11 +169,18 @@ void bench_linear(const char* only) {
       const double tb = best_seconds([&] {
         k::linear(x.data(), s.M, s.K, W, b.data(), y.data(), s.N, k::Epilogue::none, scratch.data());
       });
+      // The same with the weights not in cache (a different copy each call).
+      const auto copies = cold_copies(wq.data(), wq.size() * sizeof(wq[0]));
+      size_t next = 0;
+      const double tc = best_seconds([&] {
+        const k::Matrix Wc{k::WeightType::q8_0, copies[next++ % copies.size()].data(), s.N, s.K};
+        k::linear(x.data(), s.M, s.K, Wc, nullptr, y.data(), s.N, k::Epilogue::none, scratch.data());
+      });
       const double go = 2.0 * s.M * s.K * s.N / t * 1e-9;
       char name[64];
       std::snprintf(name, sizeof name, "%4d x %4d -> %4d %s", s.M, s.K, s.N, s.what);
-      std::printf("%-40s %8.2f %7.1f %5.2fx %6.0f%%     %5.2fx\n", name, t * 1e3, go, tf / t,
-                  100.0 * go / g_peak_int8, tb / t);
+      std::printf("%-40s %8.2f %7.1f %5.2fx %6.0f%%     %5.2fx   %8.2f %6.1f\n", name, t * 1e3, go,
+                  tf / t, 100.0 * go / g_peak_int8, tb / t, tc * 1e3, 2.0 * s.M * s.K * s.N / tc * 1e-9);
     }
   }
 }

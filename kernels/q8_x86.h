@@ -28,6 +28,27 @@ inline int32_t load_i32(const int8_t* p) {
 constexpr int32_t kQ8CvtBias = 0x4B400000;
 constexpr float kQ8CvtBiasF = 12582912.0f;  // 1.5 * 2^23
 
+#if defined(__AVX2__)
+// The VNNI policies' transpose_groups: 8 columns of a block into the panel (dst[g * ldd + t] =
+// group g of src[t]) and colsum[t] = -128 * the sum of src[t]'s bytes, with `dot` a 256-bit
+// vpdpbusd. The sums run as four independent pairs of dot products: one chain of eight was
+// what packing waited on.
+template <class Dot>
+inline void q8_transpose_groups_vnni(const uint8_t* const* src, int32_t* dst, int ldd, int32_t* colsum,
+                                     Dot dot) {
+  __m256 r[8], c[8];
+  for (int t = 0; t < 8; t++) r[t] = _mm256_loadu_ps(reinterpret_cast<const float*>(src[t]));
+  x86::transpose8(r, c);
+  const __m256i ones = _mm256_set1_epi8(1), zero = _mm256_setzero_si256();
+  __m256i s[4];
+  for (int g = 0; g < 4; g++)
+    s[g] = dot(dot(zero, ones, _mm256_castps_si256(c[g])), ones, _mm256_castps_si256(c[g + 4]));
+  for (int g = 0; g < 8; g++) _mm256_storeu_ps(reinterpret_cast<float*>(dst + g * ldd), c[g]);
+  const __m256i sum = _mm256_add_epi32(_mm256_add_epi32(s[0], s[1]), _mm256_add_epi32(s[2], s[3]));
+  _mm256_storeu_si256(reinterpret_cast<__m256i*>(colsum), _mm256_slli_epi32(_mm256_sub_epi32(zero, sum), 7));
+}
+#endif
+
 #if defined(__AVX512F__) && defined(__AVX512VNNI__)
 // int8_q8_6x32_avx512vnni: u8 (q + 128) activations x s8 weights, 6 rows x 32 columns.
 struct Q8Avx512Vnni {
@@ -54,14 +75,9 @@ struct Q8Avx512Vnni {
     for (int i = 0; i < n; i += 16)
       _mm512_store_ps(d + i, _mm512_cvtph_ps(_mm256_load_si256(reinterpret_cast<const __m256i*>(h + i))));
   }
-  // 8 columns: dst[g * ldd + t] = group g of src[t]; colsum[t] = -128 * sum of src[t]'s bytes.
   static void transpose_groups(const uint8_t* const* src, int32_t* dst, int ldd, int32_t* colsum) {
-    x86::transpose8_f32_rows(reinterpret_cast<const float* const*>(src), reinterpret_cast<float*>(dst), ldd);
-    __m256i s = _mm256_setzero_si256();
-    const __m256i ones = _mm256_set1_epi8(1);
-    for (int g = 0; g < 8; g++)
-      s = _mm256_dpbusd_epi32(s, ones, _mm256_load_si256(reinterpret_cast<const __m256i*>(dst + g * ldd)));
-    _mm256_storeu_si256(reinterpret_cast<__m256i*>(colsum), _mm256_slli_epi32(_mm256_sub_epi32(_mm256_setzero_si256(), s), 7));
+    q8_transpose_groups_vnni(src, dst, ldd, colsum,
+                             [](__m256i a, __m256i u, __m256i b) { return _mm256_dpbusd_epi32(a, u, b); });
   }
   // One-row products (Q8Gemm::gemv), two blocks at a time: acc += per lane (8 of each block)
   // the 4-byte dot products of the activation bytes (q + 128) a and the weights w[i], less
@@ -187,12 +203,8 @@ struct Q8AvxVnni : Q8Avx2Common {
   static VI prep(VI a) { return a; }
   static VI dot(VI acc, VI a, VI b) { return _mm256_dpbusd_avx_epi32(acc, a, b); }
   static void transpose_groups(const uint8_t* const* src, int32_t* dst, int ldd, int32_t* colsum) {
-    x86::transpose8_f32_rows(reinterpret_cast<const float* const*>(src), reinterpret_cast<float*>(dst), ldd);
-    __m256i s = _mm256_setzero_si256();
-    const __m256i ones = _mm256_set1_epi8(1);
-    for (int g = 0; g < 8; g++)
-      s = _mm256_dpbusd_avx_epi32(s, ones, _mm256_load_si256(reinterpret_cast<const __m256i*>(dst + g * ldd)));
-    _mm256_storeu_si256(reinterpret_cast<__m256i*>(colsum), _mm256_slli_epi32(_mm256_sub_epi32(_mm256_setzero_si256(), s), 7));
+    q8_transpose_groups_vnni(src, dst, ldd, colsum,
+                             [](__m256i a, __m256i u, __m256i b) { return _mm256_dpbusd_avx_epi32(a, u, b); });
   }
   static void block_absmax(const float* x, int nb, float* amax) { q8_block_absmax_avx2(x, nb, amax); }
   static void quantize_blocks(const float* x, int nb, const float* inv, int8_t* q) { q8_quantize_blocks_avx2<true>(x, nb, inv, q); }

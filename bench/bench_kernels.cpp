@@ -160,10 +160,12 @@ void bench_linear(const char* only) {
       const k::Matrix W{k::WeightType::q8_0, wq.data(), s.N, s.K};
       const k::Matrix Wf{k::WeightType::f32, w.data(), s.N, s.K};
       std::vector<unsigned char> scratch(k::linear_scratch_bytes(s.M, W));
-      const double t = best_seconds([&] {
-        k::linear(x.data(), s.M, s.K, W, nullptr, y.data(), s.N, k::Epilogue::none, scratch.data());
-      });
-      const double tf = best_seconds([&] { k::linear(x.data(), s.M, s.K, Wf, nullptr, y.data(), s.N); });
+      // Alternated with the f32 kernel on the same shape, so that "x f32" compares the two
+      // under the same machine load.
+      double t, tf;
+      best_seconds_interleaved(
+          [&] { k::linear(x.data(), s.M, s.K, W, nullptr, y.data(), s.N, k::Epilogue::none, scratch.data()); },
+          [&] { k::linear(x.data(), s.M, s.K, Wf, nullptr, y.data(), s.N); }, &t, &tf);
       // The engine's layers all have a bias (applied in the tile epilogue): its cost, as a ratio.
       const auto b = randn(size_t(s.N), 3);
       const double tb = best_seconds([&] {

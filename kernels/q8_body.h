@@ -39,6 +39,7 @@ namespace {
 template <class P, class B>
 struct Q8Gemm {
   static constexpr int MR = P::MR, NRV = P::NRV, L = P::LANES, NR = NRV * L, KCB = P::KCB;
+  static constexpr int kPrefetchBlocks = 32;  // see run()
   using VI = typename P::VI;
   using VF = typename P::VF;
   static_assert(P::OFFSET || P::CVT_BIAS == 0, "the start values live in the OFFSET panel");
@@ -412,10 +413,13 @@ struct Q8Gemm {
             const bool load = kb > 0 || load_c, last = kb == nkb - 1;
             pack(w, n0, nc, b0, nb, bq, bd, bs);
             // What pack() reads next (this panel's next K block, or the next panel's first),
-            // spread evenly over the row tiles (all at once is slower).
+            // spread evenly over the row tiles (all at once is slower). Only rows of up to
+            // kPrefetchBlocks blocks: on longer ones the hardware prefetchers keep up, and the
+            // extra lines in L2 cost (weights not in cache: K = 1024 about 5% faster with the
+            // prefetch, K = 3072 about 4% slower).
             const int64_t pn0 = kb + 1 < nkb ? n0 : n0 + NR, pb0 = kb + 1 < nkb ? b0 + kcb : 0;
-            const int pnr = prefetch_w ? int(std::clamp<int64_t>(pf_hi - pn0, 0, NR)) : 0;
             const int pnb = int(std::min<int64_t>(kcb, nbk - pb0));
+            const int pnr = prefetch_w && pnb <= kPrefetchBlocks ? int(std::clamp<int64_t>(pf_hi - pn0, 0, NR)) : 0;
             const int64_t n_tiles = (m_hi - m_lo + MR - 1) / MR;
             const int pf_step = n_tiles > 0 ? int((pnr + n_tiles - 1) / n_tiles) : 0;
             int pf_done = 0;

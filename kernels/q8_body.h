@@ -100,23 +100,6 @@ struct Q8Gemm {
     }
   }
 
-  // Software prefetch (to L2) of the bytes pack() reads for rows n0..n0+nr, blocks b0..b0+nb.
-  static void prefetch_rows(const Q8Rows& w, int64_t n0, int nr, int64_t b0, int nb) {
-    const BlockQ8_0* seg[kQ8MaxSegs];
-    const int seg0 = int(b0 / w.run), off0 = int(b0 % w.run);
-    for (int j = 0; j < nr; j++) {
-      w.row(w, n0 + j, seg);
-      for (int si = seg0, off = off0, left = nb; left > 0; si++, off = 0) {  // run by run
-        const int cnt = std::min(w.run - off, left);
-        const char* p = reinterpret_cast<const char*>(seg[si] + off);
-        const char* end = reinterpret_cast<const char*>(seg[si] + off + cnt);
-        for (; p < end; p += 64) __builtin_prefetch(p, 0, 2);
-        __builtin_prefetch(end - 1, 0, 2);
-        left -= cnt;
-      }
-    }
-  }
-
   // C[R][V * L] (+)= the tile's dot products over nb blocks: V <= NRV vectors of the panel, so
   // a narrow panel at the end of a thread's columns costs only the vectors it has. Inlined into
   // the tile loop: as a call it runs a few percent slower.
@@ -242,7 +225,7 @@ struct Q8Gemm {
     if (W.cols % kQ8Block != 0) return linear_generic(x, M, ldx, W, bias, y, ldy, ep, scratch);
     if (M == 1) return gemv(x, q8_act_view(scratch, 1, W.cols), W, bias, ep, y);
     run(x, M, ldx, q8_act_view(scratch, M, W.cols), q8_rows_of(W), Epi::of_linear(bias, ep),
-        ep == Epilogue::residual, y, ldy, true);
+        ep == Epilogue::residual, y, ldy);
   }
 
   // M = 1 (the pose retriever's token): dot products straight from the Q8_0 weight rows,
@@ -362,16 +345,16 @@ struct Q8Gemm {
   // C = epilogue(a . w^T), from C's contents if load_c.
   static void gemm(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
                    int64_t ldc) {
-    run(nullptr, M, 0, a, w, e, load_c, c, ldc, false);
+    run(nullptr, M, 0, a, w, e, load_c, c, ldc);
   }
 
-  // x null: qa already holds the quantized rows. prefetch_w: w's rows come from memory (a
-  // linear layer's weights do not stay in cache from one call to the next), so each panel's
-  // row tiles also fetch the next panel's rows, a few each; without that, pack() waits on them
+  // x null: qa already holds the quantized rows. A plain matrix w (a linear layer's weights,
+  // which do not stay in cache from one call to the next) is prefetched: each panel's row
+  // tiles also fetch the next panel's bytes, a slice each; without that, pack() waits on them
   // (bench_kernels' "cold W" column). Not for the convolution, whose rows are its input
-  // pixels, already in cache: there the prefetches only cost.
+  // pixels, already in cache.
   static void run(const float* x, int64_t M, int64_t ldx, const Q8Act& qa, const Q8Rows& w,
-                  const Epi& e, bool load_c, float* y, int64_t ldy, bool prefetch_w) {
+                  const Epi& e, bool load_c, float* y, int64_t ldy) {
     const int64_t N = w.n, nbk = w.nbk, K = nbk * kQ8Block;
     const int64_t np = (N + NR - 1) / NR;
     const int nkb = int((nbk + KCB - 1) / KCB);
@@ -401,8 +384,8 @@ struct Q8Gemm {
       alignas(64) float tmp[MR * NR];
       // Columns n_lo..n_hi (panels of NR) times rows m_lo..m_hi, every K block of each panel in
       // turn (the order in which each C value sums its blocks is the same whoever runs it).
-      // Prefetches (prefetch_w) reach columns up to pf_hi: the next panel a thread takes is
-      // usually the one after its current one.
+      // Prefetches reach columns up to pf_hi: the next panel a thread takes is usually the
+      // one after its current one.
       auto tiles = [&](int64_t n_lo, int64_t n_hi, int64_t m_lo, int64_t m_hi, int64_t pf_hi) {
         for (int64_t n0 = n_lo; n0 < n_hi; n0 += NR) {
           const int nc = int(std::min<int64_t>(NR, n_hi - n0));
@@ -413,22 +396,27 @@ struct Q8Gemm {
             const bool load = kb > 0 || load_c, last = kb == nkb - 1;
             pack(w, n0, nc, b0, nb, bq, bd, bs);
             // What pack() reads next (this panel's next K block, or the next panel's first),
+            // as one byte range (with K blocks, the other blocks between its rows too),
             // spread evenly over the row tiles (all at once is slower). Only rows of up to
             // kPrefetchBlocks blocks: on longer ones the hardware prefetchers keep up, and the
             // extra lines in L2 cost (weights not in cache: K = 1024 about 5% faster with the
             // prefetch, K = 3072 about 4% slower).
             const int64_t pn0 = kb + 1 < nkb ? n0 : n0 + NR, pb0 = kb + 1 < nkb ? b0 + kcb : 0;
             const int pnb = int(std::min<int64_t>(kcb, nbk - pb0));
-            const int pnr = prefetch_w && pnb <= kPrefetchBlocks ? int(std::clamp<int64_t>(pf_hi - pn0, 0, NR)) : 0;
+            const int64_t pnr = std::clamp<int64_t>(pf_hi - pn0, 0, NR);
+            const char* pf = nullptr;
+            int64_t pf_lines = 0;
+            if (w.matrix && pnb <= kPrefetchBlocks && pnr > 0) {
+              const uintptr_t lo = reinterpret_cast<uintptr_t>(w.matrix + pn0 * nbk + pb0) & ~uintptr_t(63);
+              const uintptr_t hi = reinterpret_cast<uintptr_t>(w.matrix + (pn0 + pnr - 1) * nbk + pb0 + pnb);
+              pf = reinterpret_cast<const char*>(lo);
+              pf_lines = int64_t((hi - lo + 63) / 64);
+            }
             const int64_t n_tiles = (m_hi - m_lo + MR - 1) / MR;
-            const int pf_step = n_tiles > 0 ? int((pnr + n_tiles - 1) / n_tiles) : 0;
-            int pf_done = 0;
-            for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR) {
-              if (pf_done < pnr) {
-                const int cnt = std::min(pf_step, pnr - pf_done);
-                prefetch_rows(w, pn0 + pf_done, cnt, pb0, pnb);
-                pf_done += cnt;
-              }
+            int64_t tile = 0;
+            for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR, tile++) {
+              for (int64_t l = pf_lines * tile / n_tiles; l < pf_lines * (tile + 1) / n_tiles; l++)
+                __builtin_prefetch(pf + 64 * l, 0, 2);
               const int rows = int(std::min<int64_t>(MR, m_hi - m0));
               const int8_t* aq = qa.q + m0 * qa.Kp + b0 * kQ8Block;
               const float* ad = qa.d + m0 * nbk + b0;

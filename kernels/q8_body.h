@@ -395,28 +395,35 @@ struct Q8Gemm {
             const int nb = int(std::min<int64_t>(kcb, nbk - b0));
             const bool load = kb > 0 || load_c, last = kb == nkb - 1;
             pack(w, n0, nc, b0, nb, bq, bd, bs);
-            // What pack() reads next (this panel's next K block, or the next panel's first),
-            // as one byte range (with K blocks, the other blocks between its rows too),
-            // spread evenly over the row tiles (all at once is slower). Only rows of up to
-            // kPrefetchBlocks blocks: on longer ones the hardware prefetchers keep up, and the
-            // extra lines in L2 cost (weights not in cache: K = 1024 about 5% faster with the
-            // prefetch, K = 3072 about 4% slower).
+            // What pack() reads next (this panel's next K block, or the next panel's first):
+            // its rows' segments of pnb blocks (one range where they are whole rows), in lines
+            // spread evenly over the row tiles (all at once is slower). Only segments of up
+            // to kPrefetchBlocks blocks: on longer ones the hardware prefetchers keep up, and
+            // the extra lines in L2 cost (weights not in cache: K = 1024 about 5% faster with
+            // the prefetch, K = 3072 about 4% slower).
             const int64_t pn0 = kb + 1 < nkb ? n0 : n0 + NR, pb0 = kb + 1 < nkb ? b0 + kcb : 0;
             const int pnb = int(std::min<int64_t>(kcb, nbk - pb0));
             const int64_t pnr = std::clamp<int64_t>(pf_hi - pn0, 0, NR);
-            const char* pf = nullptr;
-            int64_t pf_lines = 0;
+            const char* pf = nullptr;  // the first segment
+            int64_t pf_segs = 0, pf_seg_lines = 0;
             if (w.matrix && pnb <= kPrefetchBlocks && pnr > 0) {
-              const uintptr_t lo = reinterpret_cast<uintptr_t>(w.matrix + pn0 * nbk + pb0) & ~uintptr_t(63);
-              const uintptr_t hi = reinterpret_cast<uintptr_t>(w.matrix + (pn0 + pnr - 1) * nbk + pb0 + pnb);
-              pf = reinterpret_cast<const char*>(lo);
-              pf_lines = int64_t((hi - lo + 63) / 64);
+              pf = reinterpret_cast<const char*>(w.matrix + pn0 * nbk + pb0);
+              pf_segs = pnb == nbk ? 1 : pnr;
+              // + 1: a segment need not start on a line
+              pf_seg_lines = (int64_t(sizeof(BlockQ8_0)) * pnb * (pnb == nbk ? pnr : 1) + 63) / 64 + 1;
             }
-            const int64_t n_tiles = (m_hi - m_lo + MR - 1) / MR;
+            const int64_t pf_lines = pf_segs * pf_seg_lines, n_tiles = (m_hi - m_lo + MR - 1) / MR;
             int64_t tile = 0;
             for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR, tile++) {
-              for (int64_t l = pf_lines * tile / n_tiles; l < pf_lines * (tile + 1) / n_tiles; l++)
-                __builtin_prefetch(pf + 64 * l, 0, 2);
+              if (pf_lines > 0) {
+                const int64_t l0 = pf_lines * tile / n_tiles, l1 = pf_lines * (tile + 1) / n_tiles;
+                const int64_t stride = nbk * int64_t(sizeof(BlockQ8_0));
+                int64_t seg = l0 / pf_seg_lines, j = l0 % pf_seg_lines;
+                for (int64_t l = l0; l < l1; l++) {
+                  __builtin_prefetch(pf + seg * stride + 64 * j, 0, 2);
+                  if (++j == pf_seg_lines) { j = 0; seg++; }
+                }
+              }
               const int rows = int(std::min<int64_t>(MR, m_hi - m0));
               const int8_t* aq = qa.q + m0 * qa.Kp + b0 * kQ8Block;
               const float* ad = qa.d + m0 * nbk + b0;

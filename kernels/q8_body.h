@@ -404,10 +404,10 @@ struct Q8Gemm {
             const int64_t pn0 = kb + 1 < nkb ? n0 : n0 + NR, pb0 = kb + 1 < nkb ? b0 + kcb : 0;
             const int pnb = int(std::min<int64_t>(kcb, nbk - pb0));
             const int64_t pnr = std::clamp<int64_t>(pf_hi - pn0, 0, NR);
-            const char* pf = nullptr;  // the first segment
+            uintptr_t pf = 0;  // the first segment (an address: the last line may pass the end)
             int64_t pf_segs = 0, pf_seg_lines = 0;
             if (w.matrix && pnb <= kPrefetchBlocks && pnr > 0) {
-              pf = reinterpret_cast<const char*>(w.matrix + pn0 * nbk + pb0);
+              pf = reinterpret_cast<uintptr_t>(w.matrix + pn0 * nbk + pb0);
               pf_segs = pnb == nbk ? 1 : pnr;
               // + 1: a segment need not start on a line
               pf_seg_lines = (int64_t(sizeof(BlockQ8_0)) * pnb * (pnb == nbk ? pnr : 1) + 63) / 64 + 1;
@@ -417,11 +417,11 @@ struct Q8Gemm {
             for (int64_t m0 = m_lo; m0 < m_hi; m0 += MR, tile++) {
               if (pf_lines > 0) {
                 const int64_t l0 = pf_lines * tile / n_tiles, l1 = pf_lines * (tile + 1) / n_tiles;
-                const int64_t stride = nbk * int64_t(sizeof(BlockQ8_0));
-                int64_t seg = l0 / pf_seg_lines, j = l0 % pf_seg_lines;
+                const uintptr_t stride = uintptr_t(nbk) * sizeof(BlockQ8_0);
+                uintptr_t seg = uintptr_t(l0 / pf_seg_lines), j = uintptr_t(l0 % pf_seg_lines);
                 for (int64_t l = l0; l < l1; l++) {
-                  __builtin_prefetch(pf + seg * stride + 64 * j, 0, 2);
-                  if (++j == pf_seg_lines) { j = 0; seg++; }
+                  __builtin_prefetch(reinterpret_cast<const void*>(pf + seg * stride + 64 * j), 0, 2);
+                  if (++j == uintptr_t(pf_seg_lines)) { j = 0; seg++; }
                 }
               }
               const int rows = int(std::min<int64_t>(MR, m_hi - m0));

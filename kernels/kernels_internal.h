@@ -246,8 +246,8 @@ struct Q8Rows {
   int segs = 1, run = 0;
   // seg[0 .. segs): where row r's runs start.
   void (*row)(const Q8Rows& w, int64_t r, const BlockQ8_0** seg) = nullptr;
-  const void* user = nullptr;
-  // A plain matrix (q8_rows_of): row r at matrix + r * nbk, else null.
+  const void* user = nullptr;  // what row() of a view other than a plain matrix reads
+  // A plain matrix (q8_rows_of): row r at matrix + r * nbk (row() says so too), else null.
   const BlockQ8_0* matrix = nullptr;
 };
 Q8Rows q8_rows_of(const Matrix& W);  // W: Q8_0, W.cols a multiple of 32

@@ -95,11 +95,8 @@ Q8Rows q8_rows_of(const Matrix& W) {
   Q8Rows r;
   r.n = W.rows;
   r.nbk = r.run = W.cols / kQ8Block;
-  r.user = W.data;
   r.matrix = static_cast<const BlockQ8_0*>(W.data);
-  r.row = [](const Q8Rows& w, int64_t row, const BlockQ8_0** seg) {
-    seg[0] = static_cast<const BlockQ8_0*>(w.user) + row * w.nbk;
-  };
+  r.row = [](const Q8Rows& w, int64_t row, const BlockQ8_0** seg) { seg[0] = w.matrix + row * w.nbk; };
   return r;
 }
 

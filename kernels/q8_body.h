@@ -399,8 +399,7 @@ struct Q8Gemm {
             // its rows' segments of pnb blocks (one range where they are whole rows), in lines
             // spread evenly over the row tiles (all at once is slower). Only segments of up
             // to kPrefetchBlocks blocks: on longer ones the hardware prefetchers keep up, and
-            // the extra lines in L2 cost (weights not in cache: K = 1024 about 5% faster with
-            // the prefetch, K = 3072 about 4% slower).
+            // the extra lines in L2 cost (bench_kernels' cold W column, K = 3072 / 4096).
             const int64_t pn0 = kb + 1 < nkb ? n0 : n0 + NR, pb0 = kb + 1 < nkb ? b0 + kcb : 0;
             const int pnb = int(std::min<int64_t>(kcb, nbk - pb0));
             const int64_t pnr = std::clamp<int64_t>(pf_hi - pn0, 0, NR);

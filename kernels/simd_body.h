@@ -938,15 +938,21 @@ struct Body {
             // No key of the row seen yet (all masked so far): 0, so that their exponentials
             // are exp2(-inf) = 0, not exp2(-inf - -inf) = NaN.
             const V vm(m == -INFINITY ? 0.0f : m);
+            // The loop's pointers and flags as locals: read through the lambda's references,
+            // they are reloaded after every vector store (which may alias them).
+            float* const srow = s + i * BK;
+            float* const prow = PAIRS ? pp + i * (BK / 2) : nullptr;
+            float* const lgrow = probe ? lg + size_t(i) * nkp + key0 : nullptr;
+            const float* const grow = pair_mul ? gpad + key0 : nullptr;
+            const V vgq(gq[i]);
             for (int v = 0; v < nv; v++) {
-              V e = exp2_nonpos(V::load_aligned(s + i * BK + v * W) - vm);
-              if (pair_mul)
-                e *= xsimd::max(veps, one - V(gq[i]) * V::load_aligned(gpad + key0 + v * W));
+              V e = exp2_nonpos(V::load_aligned(srow + v * W) - vm);
+              if (grow) e *= xsimd::max(veps, one - vgq * V::load_aligned(grow + v * W));
               if constexpr (PAIRS)
-                Tr::store_bf16(e, pp + i * (BK / 2) + v * (W / 2));
+                Tr::store_bf16(e, prow + v * (W / 2));
               else
-                (ROUND ? round_bf16(e) : e).store_aligned(s + i * BK + v * W);
-              if (probe) e.store_aligned(lg + size_t(i) * nkp + key0 + v * W);
+                (ROUND ? round_bf16(e) : e).store_aligned(srow + v * W);
+              if (lgrow) e.store_aligned(lgrow + v * W);
               sum += e;
             }
             lsum[i] = vfma(lsum[i], V(alpha[i]), sum);

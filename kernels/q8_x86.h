@@ -121,18 +121,27 @@ struct Q8Avx512Vnni {
   }
   // q + 128 (u8) of each block with inv[b] = 1 / d: trunc(t + 0.5 with the sign of t), t = x / d,
   // which is the scalar rule trunc(|t| + 0.5) * sign(t) (rounding is symmetric).
+  // Two blocks at a time go to bytes through the saturating packs (the values are within
+  // +-127) and one dword permute: fewer operations than a vpmovdb per 16 values.
   static void quantize_blocks(const float* x, int nb, const float* inv, int8_t* q) {
     const __m512i sign = _mm512_set1_epi32(int32_t(0x80000000u)), half = _mm512_set1_epi32(0x3f000000);
-    for (int b = 0; b < nb; b++) {
-      const __m512 vid = _mm512_set1_ps(inv[b]);
-      __m128i h[2];
-      for (int k = 0; k < 2; k++) {
-        const __m512 t = _mm512_mul_ps(_mm512_loadu_ps(x + 32 * b + 16 * k), vid);
-        const __m512i r = _mm512_ternarylogic_epi32(_mm512_castps_si512(t), sign, half, 0xea);  // (t & sign) | 0.5
-        h[k] = _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(_mm512_add_ps(t, _mm512_castsi512_ps(r))));
+    // packs leave dword 4L + k = values 4L..4L+3 of vector k; dword j takes dword 4 (j % 4) + j / 4
+    const __m512i order = _mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15);
+    for (int b = 0; b < nb; b += 2) {
+      const int n = std::min(2, nb - b);  // blocks this step (an odd last one: zeros after it)
+      __m512i r[4];
+      for (int k = 0; k < 4; k++) {
+        if (k >= 2 * n) { r[k] = _mm512_setzero_si512(); continue; }
+        const __m512 t = _mm512_mul_ps(_mm512_loadu_ps(x + 32 * b + 16 * k), _mm512_set1_ps(inv[b + k / 2]));
+        const __m512i h = _mm512_ternarylogic_epi32(_mm512_castps_si512(t), sign, half, 0xea);  // (t & sign) | 0.5
+        r[k] = _mm512_cvttps_epi32(_mm512_add_ps(t, _mm512_castsi512_ps(h)));
       }
-      const __m256i qb = _mm256_inserti128_si256(_mm256_castsi128_si256(h[0]), h[1], 1);
-      _mm256_storeu_si256(reinterpret_cast<__m256i*>(q + 32 * b), _mm256_xor_si256(qb, _mm256_set1_epi8(char(0x80))));
+      const __m512i p = _mm512_packs_epi16(_mm512_packs_epi32(r[0], r[1]), _mm512_packs_epi32(r[2], r[3]));
+      const __m512i u = _mm512_xor_si512(_mm512_permutexvar_epi32(order, p), _mm512_set1_epi8(char(0x80)));
+      if (n == 2)
+        _mm512_storeu_si512(q + 32 * b, u);
+      else
+        _mm256_storeu_si256(reinterpret_cast<__m256i*>(q + 32 * b), _mm512_castsi512_si256(u));
     }
   }
 };

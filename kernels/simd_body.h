@@ -788,6 +788,14 @@ struct Body {
     att_pv<NC, PAIRS>(p, ldp, n, vb, ldv, o, ldo, alpha);
   }
 
+  // A head's key and value rows are read once per thread, a page or more apart (rows of the
+  // q, k, v projections' output): the hardware prefetchers do not follow them, so the bf16
+  // preparation, which reads them a row at a time, fetches kAttPrefetchRows rows ahead.
+  static constexpr int kAttPrefetchRows = 8;
+  static void prefetch_row(const float* p, int n) {  // n floats from p, a 64-byte line at a time
+    for (int i = 0; i < n; i += 16) __builtin_prefetch(p + i, 0, 3);
+  }
+
   static size_t att_thread_floats(int n_k, int hd) {
     const size_t nkp = size_t((n_k + BK - 1) / BK) * BK;
     return 2 * nkp * size_t(hd) + size_t(BQ) * BK + 2 * size_t(BQ) * hd + size_t(BQ) * nkp +
@@ -859,9 +867,11 @@ struct Body {
             const int key0 = hb * BH, nkey = std::max(0, std::min(BH, nk - key0));
             const float* ks = a.k + int64_t(key0) * a.ldk + h * hd;
             if constexpr (PAIRS) {  // the rows as pairs in vr (free until v is packed), transposed
-              for (int r = 0; r < nkey; r++)
+              for (int r = 0; r < nkey; r++) {
+                if (r + kAttPrefetchRows < nkey) prefetch_row(ks + int64_t(r + kAttPrefetchRows) * a.ldk, hd);
                 for (int d = 0; d < hd; d += W)
                   Tr::store_bf16(V::load_unaligned(ks + int64_t(r) * a.ldk + d), vr + r * (hd / 2) + d / 2);
+              }
               if (nkey > 0) transpose(vr, nkey, hd / 2, hd / 2, dst, BH);
             } else if (nkey > 0) {
               transpose(ks, nkey, hd, a.ldk, dst, BH);
@@ -874,6 +884,8 @@ struct Body {
           if constexpr (PAIRS) {  // key pairs of v, an odd last key paired with zeros
             for (int i = 0; 2 * i < nk; i++) {
               const float* v0 = a.v + int64_t(2 * i) * a.ldv + h * hd;
+              for (int r = 2 * i + kAttPrefetchRows; r < std::min(nk, 2 * i + kAttPrefetchRows + 2); r++)
+                prefetch_row(a.v + int64_t(r) * a.ldv + h * hd, hd);
               const float* v1 = 2 * i + 1 < nk ? v0 + a.ldv : nullptr;
               for (int d = 0; d < hd; d += W) Tr::interleave_bf16(v0 + d, v1 ? v1 + d : nullptr, vr + size_t(i) * hd + d);
             }

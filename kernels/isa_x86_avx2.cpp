@@ -41,6 +41,9 @@ struct TraitsAvx2 {
   static xsimd::batch<float, arch> fp16_round(xsimd::batch<float, arch> v) {
     return _mm256_cvtph_ps(_mm256_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
   }
+  // rope2d's pairs when Q is not a multiple of 8
+  using V4 = xsimd::batch<float, xsimd::sse4_2>;
+  static V4 fp16_round(V4 v) { return x86::fp16_round4(v); }
   static constexpr auto q8_linear = &q8_linear_avx2;
 };
 

@@ -71,6 +71,13 @@ struct HasBf16Dot : std::false_type {};
 template <class T>
 struct HasBf16Dot<T, std::void_t<decltype(T::BF16_DOT)>> : std::bool_constant<T::BF16_DOT> {};
 
+// Tr::V4, a 4-lane float vector beside the variant's wider one (with its Tr::fp16_round), or
+// false where the traits have none.
+template <class T, class = void>
+struct HasV4 : std::false_type {};
+template <class T>
+struct HasV4<T, std::void_t<typename T::V4>> : std::true_type {};
+
 template <class Tr>
 struct Body {
   using Traits = Tr;
@@ -1027,9 +1034,10 @@ struct Body {
 
   // ---- RoPE2D -------------------------------------------------------------------------------
   //
-  // Same arithmetic as rope2d_generic, vectorised over the pair index j within each head: the
-  // angles' cos/sin by scalar std::cos/std::sin of p * theta_j as the reference, products and
-  // sums unfused, fp16 rounding by the hardware's round-to-nearest-even conversions (exact).
+  // Same arithmetic as rope2d_generic, vectorised over the pair index j within each head (in
+  // 4-lane vectors, Tr::V4, where Q is not a multiple of the variant's width): the angles'
+  // cos/sin by scalar std::cos/std::sin of p * theta_j as the reference, products and sums
+  // unfused, fp16 rounding by the hardware's round-to-nearest-even conversions (exact).
   // Positions are patch-grid coordinates, so the cos/sin are computed once per distinct p
   // (a table over [min p, max p]) rather than for every row, when that range is small.
   static constexpr int kRopeTableRows = 128;
@@ -1059,6 +1067,27 @@ struct Body {
           cos_t[(p - p_lo) * Qp + j] = std::cos(ang);
           sin_t[(p - p_lo) * Qp + j] = std::sin(ang);
         }
+    const RopeTables tab{theta, use_table ? cos_t : nullptr, use_table ? sin_t : nullptr, Qp, p_lo};
+    if constexpr (HasV4<Tr>::value) {
+      if (Q % W != 0)
+        return rope_rows<typename Tr::V4>(x, rows, ldx, n_heads, head_dim, pos, tab, fp16_round_io);
+    }
+    rope_rows<V>(x, rows, ldx, n_heads, head_dim, pos, tab, fp16_round_io);
+  }
+  // The angles: theta[j], and (when the positions' range is small) cos / sin tables of Qp
+  // floats per position from p_lo.
+  struct RopeTables {
+    const float* theta;
+    const float* cos_t;  // null: computed per row
+    const float* sin_t;
+    int Qp;
+    int32_t p_lo;
+  };
+  // Every row's pairs in vectors of VB.
+  template <class VB>
+  static void rope_rows(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim,
+                        const int32_t* pos, const RopeTables& tab, bool fp16_round_io) {
+    const int Q = head_dim / 4;
 #pragma omp parallel for schedule(static) num_threads(threads_for(double(rows) * n_heads * head_dim * 4))
     for (int64_t r = 0; r < rows; r++) {
       float* xr = x + r * ldx;
@@ -1066,46 +1095,50 @@ struct Body {
       const float* cs[2];
       const float* sn[2];
       for (int half = 0; half < 2; half++) {
-        if (use_table) {
-          cs[half] = cos_t + (pos[2 * r + half] - p_lo) * Qp;
-          sn[half] = sin_t + (pos[2 * r + half] - p_lo) * Qp;
+        if (tab.cos_t) {
+          cs[half] = tab.cos_t + (pos[2 * r + half] - tab.p_lo) * tab.Qp;
+          sn[half] = tab.sin_t + (pos[2 * r + half] - tab.p_lo) * tab.Qp;
           continue;
         }
         const float p = float(pos[2 * r + half]);
         for (int j = 0; j < Q; j++) {
-          const float ang = p * theta[j];
+          const float ang = p * tab.theta[j];
           cs_row[half][j] = std::cos(ang);
           sn_row[half][j] = std::sin(ang);
         }
         cs[half] = cs_row[half];
         sn[half] = sn_row[half];
       }
-      for (int h = 0; h < n_heads; h++) {
-        for (int half = 0; half < 2; half++) {
-          float* u = xr + h * head_dim + half * 2 * Q;
-          int j = 0;
-          for (; j + W <= Q; j += W) {
-            V a = V::load_unaligned(u + j), b = V::load_unaligned(u + j + Q);
-            if (fp16_round_io) { a = Tr::fp16_round(a); b = Tr::fp16_round(b); }
-            const V c = V::load_aligned(cs[half] + j), sv = V::load_aligned(sn[half] + j);
-            const V ac = a * c, bs = b * sv, bc = b * c, as = a * sv;
-            V na = ac - bs, nb = bc + as;
-            if (fp16_round_io) { na = Tr::fp16_round(na); nb = Tr::fp16_round(nb); }
-            na.store_unaligned(u + j);
-            nb.store_unaligned(u + j + Q);
-          }
-          for (; j < Q; j++) {
-            float a = u[j], b = u[j + Q];
-            if (fp16_round_io) { a = fp16_round(a); b = fp16_round(b); }
-            const float c = cs[half][j], sv = sn[half][j];
-            const float ac = a * c, bs = b * sv, bc = b * c, as = a * sv;
-            float na = ac - bs, nb = bc + as;
-            if (fp16_round_io) { na = fp16_round(na); nb = fp16_round(nb); }
-            u[j] = na;
-            u[j + Q] = nb;
-          }
-        }
-      }
+      for (int h = 0; h < n_heads; h++)
+        for (int half = 0; half < 2; half++)
+          rope_pairs<VB>(xr + h * head_dim + half * 2 * Q, Q, cs[half], sn[half], fp16_round_io);
+    }
+  }
+  // The pairs (u[j], u[j + Q]), j < Q, rotated by the angles' cos c[j] and sin s[j], in vectors
+  // of VB (the variant's V, or Tr::V4 when Q is not a multiple of V's width: 16 heads of 48
+  // give Q = 12), then one at a time.
+  template <class VB>
+  __attribute__((always_inline)) static inline void rope_pairs(float* u, int Q, const float* c, const float* s, bool fp16_round_io) {
+    constexpr int VW = int(VB::size);
+    int j = 0;
+    for (; j + VW <= Q; j += VW) {
+      VB a = VB::load_unaligned(u + j), b = VB::load_unaligned(u + j + Q);
+      if (fp16_round_io) { a = Tr::fp16_round(a); b = Tr::fp16_round(b); }
+      const VB cv = VB::load_aligned(c + j), sv = VB::load_aligned(s + j);  // rows 64-byte aligned
+      const VB ac = a * cv, bs = b * sv, bc = b * cv, as = a * sv;
+      VB na = ac - bs, nb = bc + as;
+      if (fp16_round_io) { na = Tr::fp16_round(na); nb = Tr::fp16_round(nb); }
+      na.store_unaligned(u + j);
+      nb.store_unaligned(u + j + Q);
+    }
+    for (; j < Q; j++) {
+      float a = u[j], b = u[j + Q];
+      if (fp16_round_io) { a = fp16_round(a); b = fp16_round(b); }
+      const float ac = a * c[j], bs = b * s[j], bc = b * c[j], as = a * s[j];
+      float na = ac - bs, nb = bc + as;
+      if (fp16_round_io) { na = fp16_round(na); nb = fp16_round(nb); }
+      u[j] = na;
+      u[j + Q] = nb;
     }
   }
 

@@ -33,6 +33,9 @@ struct TraitsAvx512 {
   static xsimd::batch<float, arch> fp16_round(xsimd::batch<float, arch> v) {
     return _mm512_cvtph_ps(_mm512_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
   }
+  // rope2d's pairs when Q is not a multiple of 16 (16 heads of 48: Q = 12)
+  using V4 = xsimd::batch<float, xsimd::sse4_2>;
+  static V4 fp16_round(V4 v) { return x86::fp16_round4(v); }
   // The int8 path, defined in isa_x86_avx512.cpp (the bf16 source never multiplies matrices).
   static void (*const q8_linear)(const float*, int64_t, int64_t, const Matrix&, const float*, float*,
                                  int64_t, Epilogue, void*);

@@ -61,6 +61,11 @@ static inline float hmax8(__m256 v) {
   return _mm_cvtss_f32(m);
 }
 
+// 4 floats rounded to fp16 and back (nearest even, exact in float).
+static inline __m128 fp16_round4(__m128 v) {
+  return _mm_cvtph_ps(_mm_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+}
+
 static inline __m256 load8_f16(const uint16_t* p) {
   return _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p)));
 }

@@ -1151,19 +1151,27 @@ struct Body {
     for (int64_t r = 0; r < rows; r++) {
       const float* xr = x + r * ldx;
       float* yr = y + r * ldy;
-      V s0(0.0f);
+      // Four partial sums per pass: one chain of dependent adds was what the row waited on.
+      V s[4] = {V(0.0f), V(0.0f), V(0.0f), V(0.0f)};
       int64_t c = 0;
-      for (; c + W <= C; c += W) s0 += V::load_unaligned(xr + c);
-      double sum = double(xsimd::hadd(s0));
+      for (; c + 4 * W <= C; c += 4 * W)
+        for (int k = 0; k < 4; k++) s[k] += V::load_unaligned(xr + c + k * W);
+      for (; c + W <= C; c += W) s[0] += V::load_unaligned(xr + c);
+      double sum = double(xsimd::hadd((s[0] + s[1]) + (s[2] + s[3])));
       for (; c < C; c++) sum += xr[c];
       const float m = float(sum / double(C));
-      V v0(0.0f);
       const V vm(m);
-      for (c = 0; c + W <= C; c += W) {
+      for (int k = 0; k < 4; k++) s[k] = V(0.0f);
+      for (c = 0; c + 4 * W <= C; c += 4 * W)
+        for (int k = 0; k < 4; k++) {
+          const V d = V::load_unaligned(xr + c + k * W) - vm;
+          s[k] = vfma(d, d, s[k]);
+        }
+      for (; c + W <= C; c += W) {
         const V d = V::load_unaligned(xr + c) - vm;
-        v0 = vfma(d, d, v0);
+        s[0] = vfma(d, d, s[0]);
       }
-      double var = double(xsimd::hadd(v0));
+      double var = double(xsimd::hadd((s[0] + s[1]) + (s[2] + s[3])));
       for (; c < C; c++) var += double(xr[c] - m) * double(xr[c] - m);
       var /= double(C);
       const float rstd = float(1.0 / std::sqrt(var + double(eps)));

@@ -355,6 +355,9 @@ void bench_misc(const char* only) {
   std::vector<float> qk = randn(size_t(rows) * 3 * C, 16);
   t = best_seconds([&] { k::rope2d(qk.data(), rows, 3 * C, 16, 64, pos.data(), 100.0f, 1.0f, true); });
   std::printf("rope2d fp16 quirk %d x 16 x 64            %8.3f %6.1f\n", rows, t * 1e3, 8.0 * rows * C / t * 1e-9);
+  // The decoder's state stream: 16 heads of 48 (Q = 12, less than an AVX-512 vector).
+  t = best_seconds([&] { k::rope2d(qk.data(), rows, 3 * C, 16, 48, pos.data(), 100.0f, 1.0f, false); });
+  std::printf("rope2d %d x 16 x 48 state stream         %8.3f %6.1f\n", rows, t * 1e3, 8.0 * rows * 768 / t * 1e-9);
 }
 
 }  // namespace

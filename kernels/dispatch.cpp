@@ -115,6 +115,7 @@ const IsaTable& isa_table_generic() {
       "scalar",           peak_f32_generic,
       peak_int8_generic,  q8_quantize_planes_generic,
       q8_act_from_blocks_generic, q8_gemm_generic,
+      layernorm_q8_generic,
       nullptr,            nullptr,
   };
   return t;
@@ -306,7 +307,20 @@ const char* isa_override_error() {
 void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias, float* y,
             int64_t ldy, Epilogue ep, void* scratch) {
   if (M <= 0 || W.rows <= 0) return;
+  if (!x && !(scratch && layernorm_quantized_applies(W))) return;  // nothing to multiply
   active_isa().linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
+}
+
+bool layernorm_quantized_applies(const Matrix& W) {
+  return W.type == WeightType::q8_0 && W.cols % kQ8Block == 0 && W.cols <= kLayerNormQ8MaxC;
+}
+
+void layernorm_quantized(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                         const float* b, float eps, void* scratch, const float* mod_scale,
+                         const float* mod_shift) {
+  if (rows <= 0 || C <= 0 || C % kQ8Block != 0 || C > kLayerNormQ8MaxC || !scratch) return;
+  active_isa().layernorm_q8(x, rows, ldx, C, w, b, eps, mod_scale, mod_shift,
+                            q8_act_view(scratch, rows, C));
 }
 
 void attention(const AttentionArgs& a) {

@@ -17,6 +17,8 @@ void q8_quantize_planes_avxvnni(const float* x, int64_t plane, int64_t n_pix, in
 void q8_act_from_blocks_avxvnni(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
 void q8_gemm_avxvnni(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
                      int64_t ldc);
+void q8_layernorm_avxvnni(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                          const float* b, float eps, const float* ms, const float* mh, const Q8Act& a);
 
 namespace {
 
@@ -67,6 +69,7 @@ const IsaTable* isa_table_avx2() {
     r.q8_quantize_planes = f.avxvnni ? &q8_quantize_planes_avxvnni : &G::quantize_planes;
     r.q8_act_from_blocks = f.avxvnni ? &q8_act_from_blocks_avxvnni : &G::act_from_blocks;
     r.q8_gemm = f.avxvnni ? &q8_gemm_avxvnni : &G::gemm;
+    r.layernorm_q8 = f.avxvnni ? &q8_layernorm_avxvnni : &G::layernorm_quantize;
     return r;
   }();
   return &t;

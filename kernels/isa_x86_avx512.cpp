@@ -32,6 +32,7 @@ const IsaTable* isa_table_avx512() {
     r.q8_quantize_planes = &G::quantize_planes;
     r.q8_act_from_blocks = &G::act_from_blocks;
     r.q8_gemm = &G::gemm;
+    r.layernorm_q8 = &G::layernorm_quantize;
     r.attention_bf16 = attention_avx512bf16();
     r.attention_bf16_path = r.attention_bf16 ? "avx512-bf16" : nullptr;
     return r;

@@ -52,9 +52,23 @@ enum class Epilogue : int {
 // int32 accumulation) when `scratch` holds linear_scratch_bytes(M, W) bytes (64-byte aligned
 // is best, any alignment works); with scratch == nullptr they are dequantized on the fly and
 // multiplied in f32 (slower, no quantization of the activations).
+//
+// x == nullptr: `scratch` already holds the quantized rows, written by layernorm_quantized()
+// (only where layernorm_quantized_applies(W); ldx is then unused).
 size_t linear_scratch_bytes(int64_t M, const Matrix& W);
 void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
             float* y, int64_t ldy, Epilogue ep = Epilogue::none, void* scratch = nullptr);
+
+// Layernorm fused with the int8 path's quantizer, for the linears that read a layernorm's
+// output: layernorm_quantized(x, rows, ...) into `scratch` (linear_scratch_bytes(rows, W)
+// bytes), then linear(nullptr, rows, 0, W, ..., scratch) give the same bits as layernorm()
+// into y then linear(y, rows, C, W, ..., scratch), without writing and reading y. For any
+// linear whose weights have W.cols == C and for which layernorm_quantized_applies().
+constexpr int64_t kLayerNormQ8MaxC = 8192;
+bool layernorm_quantized_applies(const Matrix& W);  // Q8_0, cols a multiple of 32, <= the max
+void layernorm_quantized(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                         const float* b, float eps, void* scratch,
+                         const float* mod_scale = nullptr, const float* mod_shift = nullptr);
 
 // --- attention ----------------------------------------------------------------------------
 

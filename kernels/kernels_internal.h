@@ -214,6 +214,8 @@ void attention_generic(const AttentionArgs& a);
 void layernorm_generic(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
                        const float* b, float eps, float* y, int64_t ldy, const float* mod_scale,
                        const float* mod_shift);
+void layernorm_row_generic(const float* xr, int64_t C, const float* w, const float* b, float eps,
+                           const float* mod_scale, const float* mod_shift, float* yr);
 void gelu_generic(float* x, int64_t n);
 void silu_generic(const float* x, float* y, int64_t n);
 void rope2d_generic(float* x, int64_t rows, int64_t ldx, int n_heads, int head_dim,
@@ -263,6 +265,10 @@ void q8_quantize_planes_generic(const float* x, int64_t plane, int64_t n_pix, in
 void q8_act_from_blocks_generic(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
 void q8_gemm_generic(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c,
                      float* c, int64_t ldc);
+// The generic variant's IsaTable::layernorm_q8.
+void layernorm_q8_generic(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                          const float* b, float eps, const float* mod_scale, const float* mod_shift,
+                          const Q8Act& a);
 
 // --- dispatch --------------------------------------------------------------------------------
 
@@ -308,6 +314,12 @@ struct IsaTable {
   void (*q8_act_from_blocks)(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
   void (*q8_gemm)(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
                   int64_t ldc);
+  // layernorm() of rows of C <= kLayerNormQ8MaxC channels, each row quantized as the int8 path
+  // of linear() quantizes an activation row (into a, its scratch): the same bytes as
+  // layernorm() then linear()'s quantizer, without the rows in between.
+  void (*layernorm_q8)(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                       const float* b, float eps, const float* mod_scale, const float* mod_shift,
+                       const Q8Act& a);
   // attention() with AttentionArgs::bf16 on the CPU's bf16 dot product, and its name; null
   // when the variant has none (its attention() then rounds fp32 operands).
   void (*attention_bf16)(const AttentionArgs& a);

@@ -76,7 +76,7 @@ void linear_generic(const float* x, int64_t M, int64_t ldx, const Matrix& W, con
                     float* y, int64_t ldy, Epilogue ep, void* scratch) {
   if (W.type == WeightType::q8_0 && scratch) {
     const Q8Act a = q8_act_view(scratch, M, W.cols);
-    q8_quantize_rows_generic(x, M, ldx, W.cols, a);
+    if (x) q8_quantize_rows_generic(x, M, ldx, W.cols, a);  // else quantized by layernorm_q8
     q8_linear_generic(a, M, W, bias, y, ldy, ep);
     return;
   }
@@ -208,6 +208,18 @@ void q8_gemm_generic(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, b
       float& y = c[m * ldc + n];
       y = e.apply(load_c ? y + acc : acc, m, n);
     }
+  }
+}
+
+void layernorm_q8_generic(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                          const float* b, float eps, const float* mod_scale, const float* mod_shift,
+                          const Q8Act& a) {
+  const int64_t nbk = a.Kp / kQ8Block;
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(rows) * C * 8))
+  for (int64_t r = 0; r < rows; r++) {
+    float row[kLayerNormQ8MaxC];
+    layernorm_row_generic(x + r * ldx, C, w, b, eps, mod_scale, mod_shift, row);
+    q8_quantize_rows_generic(row, 1, C, C, Q8Act{a.q + r * a.Kp, a.d + r * nbk, a.Kp});
   }
 }
 

@@ -219,7 +219,8 @@ struct Q8Gemm {
   }
 
   // y = epilogue(x W^T + b): quantize x into scratch, then the panel GEMM, in one parallel
-  // region (the team quantizes its rows, waits, then multiplies).
+  // region (the team quantizes its rows, waits, then multiplies). x null: scratch already holds
+  // the quantized rows (layernorm_quantize).
   static void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                      float* y, int64_t ldy, Epilogue ep, void* scratch) {
     if (W.cols % kQ8Block != 0) return linear_generic(x, M, ldx, W, bias, y, ldy, ep, scratch);
@@ -236,7 +237,7 @@ struct Q8Gemm {
   static void gemv(const float* x, const Q8Act& qa, const Matrix& W, const float* bias,
                    Epilogue ep, float* y) {
     const int64_t N = W.rows, nbk = W.cols / kQ8Block;
-    quantize_row(x, nbk, qa.q, qa.d);
+    if (x) quantize_row(x, nbk, qa.q, qa.d);
     const Epi e = Epi::of_linear(bias, ep);
     const BlockQ8_0* w = static_cast<const BlockQ8_0*>(W.data);
     constexpr int G = P::GV_BLOCKS, CH = 64;  // blocks per gv_dot; blocks whose scales convert together
@@ -277,6 +278,20 @@ struct Q8Gemm {
         for (int l = 0; l < L; l++) v += lanes[l];
         y[n] = e.apply(ep == Epilogue::residual ? y[n] + v : v, 0, n);
       }
+    }
+  }
+
+  // IsaTable::layernorm_q8: each row normalised by the f32 body's layernorm_row into a local
+  // row, then quantized by quantize_row, as linear() would quantize layernorm()'s output.
+  static void layernorm_quantize(const float* x, int64_t rows, int64_t ldx, int64_t C,
+                                 const float* w, const float* b, float eps, const float* ms,
+                                 const float* mh, const Q8Act& a) {
+    const int64_t nbk = C / kQ8Block;
+#pragma omp parallel for schedule(static) num_threads(threads_for(double(rows) * C * 8))
+    for (int64_t r = 0; r < rows; r++) {
+      alignas(64) float row[kLayerNormQ8MaxC];
+      B::layernorm_row(x + r * ldx, C, w, b, eps, ms, mh, row);
+      quantize_row(row, nbk, a.q + r * a.Kp, a.d + r * nbk);
     }
   }
 

@@ -46,6 +46,11 @@ void q8_gemm_avxvnni(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, b
   Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::gemm(a, M, w, e, load_c, c, ldc);
 }
 
+void q8_layernorm_avxvnni(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
+                          const float* b, float eps, const float* ms, const float* mh, const Q8Act& a) {
+  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::layernorm_quantize(x, rows, ldx, C, w, b, eps, ms, mh, a);
+}
+
 double q8_peak_avxvnni(int threads) {
   return Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::peak(threads);
 }

@@ -1148,44 +1148,45 @@ struct Body {
                         const float* b, float eps, float* y, int64_t ldy, const float* ms,
                         const float* mh) {
 #pragma omp parallel for schedule(static) num_threads(threads_for(double(rows) * C * 4))
-    for (int64_t r = 0; r < rows; r++) {
-      const float* xr = x + r * ldx;
-      float* yr = y + r * ldy;
-      // Four partial sums per pass: one chain of dependent adds was what the row waited on.
-      V s[4] = {V(0.0f), V(0.0f), V(0.0f), V(0.0f)};
-      int64_t c = 0;
-      for (; c + 4 * W <= C; c += 4 * W)
-        for (int k = 0; k < 4; k++) s[k] += V::load_unaligned(xr + c + k * W);
-      for (; c + W <= C; c += W) s[0] += V::load_unaligned(xr + c);
-      double sum = double(xsimd::hadd((s[0] + s[1]) + (s[2] + s[3])));
-      for (; c < C; c++) sum += xr[c];
-      const float m = float(sum / double(C));
-      const V vm(m);
-      for (int k = 0; k < 4; k++) s[k] = V(0.0f);
-      for (c = 0; c + 4 * W <= C; c += 4 * W)
-        for (int k = 0; k < 4; k++) {
-          const V d = V::load_unaligned(xr + c + k * W) - vm;
-          s[k] = vfma(d, d, s[k]);
-        }
-      for (; c + W <= C; c += W) {
-        const V d = V::load_unaligned(xr + c) - vm;
-        s[0] = vfma(d, d, s[0]);
+    for (int64_t r = 0; r < rows; r++) layernorm_row(x + r * ldx, C, w, b, eps, ms, mh, y + r * ldy);
+  }
+  // One row of layernorm() (also the int8 path's layernorm_quantize, which must match it).
+  static void layernorm_row(const float* xr, int64_t C, const float* w, const float* b, float eps,
+                            const float* ms, const float* mh, float* yr) {
+    // Four partial sums per pass: one chain of dependent adds was what the row waited on.
+    V s[4] = {V(0.0f), V(0.0f), V(0.0f), V(0.0f)};
+    int64_t c = 0;
+    for (; c + 4 * W <= C; c += 4 * W)
+      for (int k = 0; k < 4; k++) s[k] += V::load_unaligned(xr + c + k * W);
+    for (; c + W <= C; c += W) s[0] += V::load_unaligned(xr + c);
+    double sum = double(xsimd::hadd((s[0] + s[1]) + (s[2] + s[3])));
+    for (; c < C; c++) sum += xr[c];
+    const float m = float(sum / double(C));
+    const V vm(m);
+    for (int k = 0; k < 4; k++) s[k] = V(0.0f);
+    for (c = 0; c + 4 * W <= C; c += 4 * W)
+      for (int k = 0; k < 4; k++) {
+        const V d = V::load_unaligned(xr + c + k * W) - vm;
+        s[k] = vfma(d, d, s[k]);
       }
-      double var = double(xsimd::hadd((s[0] + s[1]) + (s[2] + s[3])));
-      for (; c < C; c++) var += double(xr[c] - m) * double(xr[c] - m);
-      var /= double(C);
-      const float rstd = float(1.0 / std::sqrt(var + double(eps)));
-      const V vr(rstd), one(1.0f);
-      for (c = 0; c + W <= C; c += W) {
-        V v = (V::load_unaligned(xr + c) - vm) * vr * V::load_unaligned(w + c) + V::load_unaligned(b + c);
-        if (ms) v = vfma(v, one + V::load_unaligned(ms + c), V::load_unaligned(mh + c));
-        v.store_unaligned(yr + c);
-      }
-      for (; c < C; c++) {
-        float v = (xr[c] - m) * rstd * w[c] + b[c];
-        if (ms) v = v * (1.0f + ms[c]) + mh[c];
-        yr[c] = v;
-      }
+    for (; c + W <= C; c += W) {
+      const V d = V::load_unaligned(xr + c) - vm;
+      s[0] = vfma(d, d, s[0]);
+    }
+    double var = double(xsimd::hadd((s[0] + s[1]) + (s[2] + s[3])));
+    for (; c < C; c++) var += double(xr[c] - m) * double(xr[c] - m);
+    var /= double(C);
+    const float rstd = float(1.0 / std::sqrt(var + double(eps)));
+    const V vr(rstd), one(1.0f);
+    for (c = 0; c + W <= C; c += W) {
+      V v = (V::load_unaligned(xr + c) - vm) * vr * V::load_unaligned(w + c) + V::load_unaligned(b + c);
+      if (ms) v = vfma(v, one + V::load_unaligned(ms + c), V::load_unaligned(mh + c));
+      v.store_unaligned(yr + c);
+    }
+    for (; c < C; c++) {
+      float v = (xr[c] - m) * rstd * w[c] + b[c];
+      if (ms) v = v * (1.0f + ms[c]) + mh[c];
+      yr[c] = v;
     }
   }
 

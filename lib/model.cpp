@@ -37,6 +37,43 @@ void layernorm(Ctx& c, const float* x, int64_t rows, int64_t C, const NormW& n, 
   k::layernorm(x, rows, C, C, n.w, n.b, c.cfg.ln_eps, y, C, mod_scale, mod_shift);
 }
 
+// LN(x) as the linears after a layernorm read it: quantized once, straight into the int8
+// path's scratch, where every one of them takes Q8_0 weights (layernorm_quantized: no float
+// rows written and read back), else as floats.
+struct Normed {
+  const float* f32 = nullptr;  // LN(x) [n, C], or null
+  void* q8 = nullptr;          // or linear()'s scratch holding it quantized
+};
+
+Normed normalize(Ctx& c, const float* x, int64_t n, int64_t C, const NormW& nw,
+                 std::initializer_list<const LinearW*> readers, const float* mod_scale = nullptr,
+                 const float* mod_shift = nullptr) {
+  bool q8 = readers.size() > 0;
+  for (const LinearW* w : readers) q8 = q8 && w->in() == C && k::layernorm_quantized_applies(w->w);
+  // Room for the floats either way (more than the quantized rows take), so that the plan of a
+  // model with Q8_0 weights, as the config-only plan assumes, bounds one of any other types.
+  const size_t q8_floats = q8 ? (k::linear_scratch_bytes(n, (*readers.begin())->w) + 3) / 4 : 0;
+  float* buf = c.alloc(std::max(size_t(n) * C, q8_floats));
+  Normed r;
+  if (q8) {
+    r.q8 = buf;
+    if (!c.plan())
+      k::layernorm_quantized(x, n, C, C, nw.w, nw.b, c.cfg.ln_eps, r.q8, mod_scale, mod_shift);
+  } else {
+    layernorm(c, x, n, C, nw, buf, mod_scale, mod_shift);
+    r.f32 = buf;
+  }
+  return r;
+}
+
+// linear() of normalised rows (W.in() columns; W one of normalize()'s readers).
+void linear(Ctx& c, const Normed& x, int64_t M, const LinearW& W, float* y, int64_t ldy,
+            k::Epilogue ep = k::Epilogue::none) {
+  if (x.f32) return linear(c, x.f32, M, W.in(), W, y, ldy, ep);
+  if (c.plan()) return;
+  k::linear(nullptr, M, 0, W.w, W.b, y, ldy, ep, x.q8);
+}
+
 void copy(Ctx& c, float* dst, const float* src, size_t n) {
   if (c.plan()) return;
   std::memcpy(dst, src, n * sizeof(float));
@@ -95,20 +132,20 @@ bool single_key(int n_k, const AttnGate& g) {
 }
 
 // x += proj(Attn(qkv(xn))) over n tokens.
-void self_attention_forward(Ctx& c, float* x, const float* xn, int n, const AttnW& W, int heads,
+void self_attention_forward(Ctx& c, float* x, const Normed& xn, int n, const AttnW& W, int heads,
                             const int32_t* pos, bool fp16, const AttnGate& g, const char* tag) {
   ArenaScope scope(c.arena);
   const int C = int(W.proj.out());
   const int hd = C / heads;
   if (single_key(n, g) && !tag) {  // x += proj(v(xn)): the last third of the qkv rows
     float* v = c.alloc(size_t(C));
-    linear(c, xn, 1, C, W.qkv.rows(2 * C, C), v, C);
+    linear(c, xn, 1, W.qkv.rows(2 * C, C), v, C);
     linear(c, v, 1, C, W.proj, x, C, k::Epilogue::residual);
     return;
   }
   float* qkv = c.alloc(size_t(n) * 3 * C);
   float* o = c.alloc(size_t(n) * C);
-  linear(c, xn, n, C, W.qkv, qkv, 3 * C);
+  linear(c, xn, n, W.qkv, qkv, 3 * C);
   rope(c, qkv, n, 3 * C, heads, hd, pos, fp16);      // q
   rope(c, qkv + C, n, 3 * C, heads, hd, pos, fp16);  // k
   if (tag) c.report(tag, 0, qkv, size_t(n) * 3 * C);
@@ -118,7 +155,7 @@ void self_attention_forward(Ctx& c, float* x, const float* xn, int n, const Attn
 }
 
 // x += proj(Attn(q(xn), k(yn), v(yn))).
-void cross_attention_forward(Ctx& c, float* x, const float* xn, int nx, const float* yn, int ny,
+void cross_attention_forward(Ctx& c, float* x, const Normed& xn, int nx, const Normed& yn, int ny,
                              const CrossAttnW& W, int heads, const Rope& r, const AttnGate& g,
                              const char* tag_q, const char* tag_k) {
   ArenaScope scope(c.arena);
@@ -127,7 +164,7 @@ void cross_attention_forward(Ctx& c, float* x, const float* xn, int nx, const fl
   if (single_key(ny, g) && !tag_q && !tag_k) {  // every row of x += proj(v(yn)), computed once
     float* v = c.alloc(size_t(C));
     float* o = c.alloc(size_t(C));
-    linear(c, yn, 1, C, W.v, v, C);
+    linear(c, yn, 1, W.v, v, C);
     linear(c, v, 1, C, W.proj, o, C);
     if (!c.plan())
       for (int i = 0; i < nx; i++)
@@ -138,9 +175,9 @@ void cross_attention_forward(Ctx& c, float* x, const float* xn, int nx, const fl
   float* kk = c.alloc(size_t(ny) * C);
   float* v = c.alloc(size_t(ny) * C);
   float* o = c.alloc(size_t(nx) * C);
-  linear(c, xn, nx, C, W.q, q, C);
-  linear(c, yn, ny, C, W.k, kk, C);
-  linear(c, yn, ny, C, W.v, v, C);
+  linear(c, xn, nx, W.q, q, C);
+  linear(c, yn, ny, W.k, kk, C);
+  linear(c, yn, ny, W.v, v, C);
   rope(c, q, nx, C, heads, hd, r.q_pos, false);
   rope(c, kk, ny, C, heads, hd, r.k_pos, false);
   if (tag_q) c.report(tag_q, 0, q, size_t(nx) * C);
@@ -150,24 +187,25 @@ void cross_attention_forward(Ctx& c, float* x, const float* xn, int nx, const fl
 }
 
 // x += fc2(GELU(fc1(xn))).
-void mlp_forward(Ctx& c, float* x, const float* xn, int n, const MlpW& W) {
+void mlp_forward(Ctx& c, float* x, const Normed& xn, int n, const MlpW& W) {
   ArenaScope scope(c.arena);
-  const int64_t C = W.fc1.in(), Hd = W.fc1.out();
+  const int64_t Hd = W.fc1.out();
   float* h = c.alloc(size_t(n) * Hd);
-  linear(c, xn, n, C, W.fc1, h, Hd, k::Epilogue::gelu);
+  linear(c, xn, n, W.fc1, h, Hd, k::Epilogue::gelu);
   linear(c, h, n, Hd, W.fc2, x, W.fc2.out(), k::Epilogue::residual);
 }
 
 // Pre-norm ViT block (encoder).
 void encoder_block_forward(Ctx& c, float* x, int n, const EncBlockW& W, int heads,
                            const int32_t* pos, const char* tag) {
-  ArenaScope scope(c.arena);
   const int C = int(W.attn.proj.out());
-  float* xn = c.alloc(size_t(n) * C);
-  layernorm(c, x, n, C, W.norm1, xn);
-  self_attention_forward(c, x, xn, n, W.attn, heads, pos, /*fp16=*/true, AttnGate(), tag);
-  layernorm(c, x, n, C, W.norm2, xn);
-  mlp_forward(c, x, xn, n, W.mlp);
+  {
+    ArenaScope scope(c.arena);
+    const Normed xn = normalize(c, x, n, C, W.norm1, {&W.attn.qkv});
+    self_attention_forward(c, x, xn, n, W.attn, heads, pos, /*fp16=*/true, AttnGate(), tag);
+  }
+  ArenaScope scope(c.arena);
+  mlp_forward(c, x, normalize(c, x, n, C, W.norm2, {&W.mlp.fc1}), n, W.mlp);
 }
 
 struct DecTags {
@@ -182,22 +220,25 @@ void decoder_block_forward(Ctx& c, float* x, int nx, const float* y, int ny, con
                            int heads, const int32_t* xpos, const int32_t* ypos,
                            const AttnGate& self_gate, const AttnGate& cross_gate,
                            const DecTags& tags, bool self_attention_only = false) {
-  ArenaScope scope(c.arena);
   const int C = int(W.attn.proj.out());
-  float* xn = c.alloc(size_t(nx) * C);
-  float* yn = c.alloc(size_t(ny) * C);
-  layernorm(c, x, nx, C, W.norm1, xn);
-  self_attention_forward(c, x, xn, nx, W.attn, heads, xpos, false, self_gate, tags.self);
+  {
+    ArenaScope scope(c.arena);
+    const Normed xn = normalize(c, x, nx, C, W.norm1, {&W.attn.qkv});
+    self_attention_forward(c, x, xn, nx, W.attn, heads, xpos, false, self_gate, tags.self);
+  }
   if (self_attention_only) return;
-  layernorm(c, y, ny, C, W.norm_y, yn);
-  layernorm(c, x, nx, C, W.norm2, xn);
-  Rope r;
-  r.q_pos = xpos;
-  r.k_pos = ypos;
-  cross_attention_forward(c, x, xn, nx, yn, ny, W.cross, heads, r, cross_gate, tags.cross_q,
-                          tags.cross_k);
-  layernorm(c, x, nx, C, W.norm3, xn);
-  mlp_forward(c, x, xn, nx, W.mlp);
+  {
+    ArenaScope scope(c.arena);
+    const Normed yn = normalize(c, y, ny, C, W.norm_y, {&W.cross.k, &W.cross.v});
+    const Normed xn = normalize(c, x, nx, C, W.norm2, {&W.cross.q});
+    Rope r;
+    r.q_pos = xpos;
+    r.k_pos = ypos;
+    cross_attention_forward(c, x, xn, nx, yn, ny, W.cross, heads, r, cross_gate, tags.cross_q,
+                            tags.cross_k);
+  }
+  ArenaScope scope(c.arena);
+  mlp_forward(c, x, normalize(c, x, nx, C, W.norm3, {&W.mlp.fc1}), nx, W.mlp);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -389,17 +430,19 @@ void final_transform_forward(Ctx& c, const StreamState& s, const float* tokens, 
   const int Cd = c.cfg.dec_dim, N = c.N;
   float* act = c.alloc(size_t(Cd));
   float* ss = c.alloc(size_t(2) * Cd);  // [shift | scale]
-  float* xn = c.alloc(size_t(N) * Cd);
   if (!c.plan()) k::silu(ptok, act, Cd);
   copy(c, out, tokens, size_t(N) * Cd);
   for (const CondBlockW& b : c.w.final_transform) {
-    linear(c, act, 1, Cd, b.norm1.mod, ss, 2 * Cd);
-    layernorm(c, out, N, Cd, b.norm1.norm, xn, ss + Cd, ss);
-    self_attention_forward(c, out, xn, N, b.attn, c.cfg.final_transform_heads, s.img_pos + 2,
-                           false, AttnGate(), nullptr);
+    {
+      ArenaScope block(c.arena);
+      linear(c, act, 1, Cd, b.norm1.mod, ss, 2 * Cd);
+      const Normed xn = normalize(c, out, N, Cd, b.norm1.norm, {&b.attn.qkv}, ss + Cd, ss);
+      self_attention_forward(c, out, xn, N, b.attn, c.cfg.final_transform_heads, s.img_pos + 2,
+                             false, AttnGate(), nullptr);
+    }
+    ArenaScope block(c.arena);
     linear(c, act, 1, Cd, b.norm2.mod, ss, 2 * Cd);
-    layernorm(c, out, N, Cd, b.norm2.norm, xn, ss + Cd, ss);
-    mlp_forward(c, out, xn, N, b.mlp);
+    mlp_forward(c, out, normalize(c, out, N, Cd, b.norm2.norm, {&b.mlp.fc1}, ss + Cd, ss), N, b.mlp);
   }
   c.report("head_cross_tokens", 0, out, size_t(N) * Cd);
 }

@@ -400,6 +400,50 @@ TEST_CASE("linear: Q8_0 int8 path gives the same bits on any thread count, every
   });
 }
 
+TEST_CASE("layernorm_quantized then linear(nullptr): the bits of layernorm then linear, Q8_0, every variant") {
+  // The fused path quantizes the normalised rows in place of linear(): the outputs must be
+  // the unfused ones exactly, for the gemv (M = 1) and the GEMM, with ModLN, every epilogue,
+  // and one scratch read by two linears (K and V of a cross-attention).
+  struct S { int M, C, N; };
+  for_each_isa([&] {
+    for (S s : {S{1, 64, 7}, S{7, 1056, 40}, S{13, 768, 33}, S{40, 96, 65}}) {
+      for (int mod = 0; mod < 2; mod++) {
+        CAPTURE(s.M); CAPTURE(s.C); CAPTURE(s.N); CAPTURE(mod);
+        const int ldx = s.C + 5;
+        auto x = randn(size_t(s.M) * ldx, 51u + s.C, 2.0f);
+        for (int i = 0; i < s.C; i++) x[size_t(i)] += 8.0f;  // a large mean in row 0
+        const auto g = randn(size_t(s.C), 52), be = randn(size_t(s.C), 53);
+        const auto ms = randn(size_t(s.C), 54), mh = randn(size_t(s.C), 55);
+        const float* msp = mod ? ms.data() : nullptr;
+        const float* mhp = mod ? mh.data() : nullptr;
+        auto w1 = randn(size_t(s.N) * s.C, 56u + s.N), w2 = randn(size_t(s.N) * s.C, 57u + s.N);
+        const auto wq1 = quantize_weights(w1), wq2 = quantize_weights(w2);
+        const auto b = randn(size_t(s.N), 58);
+        const k::Matrix W1{k::WeightType::q8_0, wq1.data(), s.N, s.C}, W2{k::WeightType::q8_0, wq2.data(), s.N, s.C};
+        REQUIRE(k::layernorm_quantized_applies(W1));
+        std::vector<float> xn(size_t(s.M) * s.C);
+        k::layernorm(x.data(), s.M, ldx, s.C, g.data(), be.data(), 1e-6f, xn.data(), s.C, msp, mhp);
+        std::vector<unsigned char> scratch(k::linear_scratch_bytes(s.M, W1)), fused(scratch.size());
+        k::layernorm_quantized(x.data(), s.M, ldx, s.C, g.data(), be.data(), 1e-6f, fused.data(), msp, mhp);
+        for (int ep = 0; ep < 3; ep++) {
+          CAPTURE(ep);
+          for (const k::Matrix* W : {&W1, &W2}) {
+            std::vector<float> y(size_t(s.M) * s.N, 0.5f), yf(y);
+            k::linear(xn.data(), s.M, s.C, *W, b.data(), y.data(), s.N, k::Epilogue(ep), scratch.data());
+            k::linear(nullptr, s.M, 0, *W, b.data(), yf.data(), s.N, k::Epilogue(ep), fused.data());
+            CHECK(std::memcmp(y.data(), yf.data(), y.size() * sizeof(float)) == 0);
+          }
+        }
+      }
+    }
+    // Where the int8 path does not apply, the fused one does not either.
+    const std::vector<float> wf(size_t(4) * 64, 0.5f);
+    CHECK_FALSE(k::layernorm_quantized_applies(k::Matrix{k::WeightType::f32, wf.data(), 4, 64}));
+    CHECK_FALSE(k::layernorm_quantized_applies(k::Matrix{k::WeightType::q8_0, wf.data(), 4, 48}));
+    CHECK_FALSE(k::layernorm_quantized_applies(k::Matrix{k::WeightType::q8_0, wf.data(), 4, k::kLayerNormQ8MaxC + 32}));
+  });
+}
+
 TEST_CASE("linear: Q8_0 weights on random activations, with and without scratch, every variant") {
   struct S { int M, K, N; };
   for_each_isa([&] {

@@ -53,7 +53,7 @@ Normed normalize(Ctx& c, const float* x, int64_t n, int64_t C, const NormW& nw,
   // Room for the floats either way (more than the quantized rows take), so that the plan of a
   // model with Q8_0 weights, as the config-only plan assumes, bounds one of any other types.
   const size_t q8_floats = q8 ? (k::linear_scratch_bytes(n, (*readers.begin())->w) + 3) / 4 : 0;
-  float* buf = c.alloc(std::max(size_t(n) * C, q8_floats));
+  float* buf = c.alloc(std::max(size_t(n) * size_t(C), q8_floats));
   Normed r;
   if (q8) {
     r.q8 = buf;

@@ -347,6 +347,9 @@ void bench_misc(const char* only) {
   std::vector<float> y(x.size());
   double t = best_seconds([&] { k::layernorm(x.data(), rows, C, C, w.data(), b.data(), 1e-6f, y.data(), C); });
   std::printf("layernorm %d x %d                     %8.3f %6.1f\n", rows, C, t * 1e3, 8.0 * rows * C / t * 1e-9);
+  // The decoder's width.
+  t = best_seconds([&] { k::layernorm(x.data(), rows, 768, 768, w.data(), b.data(), 1e-6f, y.data(), 768); });
+  std::printf("layernorm %d x 768 decoder              %8.3f %6.1f\n", rows, t * 1e3, 8.0 * rows * 768 / t * 1e-9);
   std::vector<float> g = randn(size_t(rows) * 4096, 15);
   t = best_seconds([&] { k::gelu(g.data(), int64_t(g.size())); });
   std::printf("gelu (erf) %d x 4096                  %8.3f %6.1f\n", rows, t * 1e3, 8.0 * g.size() / t * 1e-9);

@@ -1153,27 +1153,19 @@ struct Body {
   // One row of layernorm() (also the int8 path's layernorm_quantize, which must match it).
   static void layernorm_row(const float* xr, int64_t C, const float* w, const float* b, float eps,
                             const float* ms, const float* mh, float* yr) {
-    // Four partial sums per pass: one chain of dependent adds was what the row waited on.
-    V s[4] = {V(0.0f), V(0.0f), V(0.0f), V(0.0f)};
+    V s0(0.0f);
     int64_t c = 0;
-    for (; c + 4 * W <= C; c += 4 * W)
-      for (int k = 0; k < 4; k++) s[k] += V::load_unaligned(xr + c + k * W);
-    for (; c + W <= C; c += W) s[0] += V::load_unaligned(xr + c);
-    double sum = double(xsimd::hadd((s[0] + s[1]) + (s[2] + s[3])));
+    for (; c + W <= C; c += W) s0 += V::load_unaligned(xr + c);
+    double sum = double(xsimd::hadd(s0));
     for (; c < C; c++) sum += xr[c];
     const float m = float(sum / double(C));
+    V v0(0.0f);
     const V vm(m);
-    for (int k = 0; k < 4; k++) s[k] = V(0.0f);
-    for (c = 0; c + 4 * W <= C; c += 4 * W)
-      for (int k = 0; k < 4; k++) {
-        const V d = V::load_unaligned(xr + c + k * W) - vm;
-        s[k] = vfma(d, d, s[k]);
-      }
-    for (; c + W <= C; c += W) {
+    for (c = 0; c + W <= C; c += W) {
       const V d = V::load_unaligned(xr + c) - vm;
-      s[0] = vfma(d, d, s[0]);
+      v0 = vfma(d, d, v0);
     }
-    double var = double(xsimd::hadd((s[0] + s[1]) + (s[2] + s[3])));
+    double var = double(xsimd::hadd(v0));
     for (; c < C; c++) var += double(xr[c] - m) * double(xr[c] - m);
     var /= double(C);
     const float rstd = float(1.0 / std::sqrt(var + double(eps)));

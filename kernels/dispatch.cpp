@@ -311,14 +311,19 @@ void linear(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float
   active_isa().linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
 }
 
+namespace {
+// Rows of C channels that layernorm_quantized takes: whole Q8 blocks, within its row buffer.
+bool layernorm_q8_width(int64_t C) { return C > 0 && C % kQ8Block == 0 && C <= kLayerNormQ8MaxC; }
+}  // namespace
+
 bool layernorm_quantized_applies(const Matrix& W) {
-  return W.type == WeightType::q8_0 && W.cols % kQ8Block == 0 && W.cols <= kLayerNormQ8MaxC;
+  return W.type == WeightType::q8_0 && layernorm_q8_width(W.cols);
 }
 
 void layernorm_quantized(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
                          const float* b, float eps, void* scratch, const float* mod_scale,
                          const float* mod_shift) {
-  if (rows <= 0 || C <= 0 || C % kQ8Block != 0 || C > kLayerNormQ8MaxC || !scratch) return;
+  if (rows <= 0 || !layernorm_q8_width(C) || !scratch) return;
   active_isa().layernorm_q8(x, rows, ldx, C, w, b, eps, mod_scale, mod_shift,
                             q8_act_view(scratch, rows, C));
 }

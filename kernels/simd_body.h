@@ -84,6 +84,12 @@ struct Body {
   using A = typename Tr::arch;
   using V = xsimd::batch<float, A>;
   static constexpr int W = int(V::size);
+
+  // Software prefetch (to L1) of `bytes` from address `begin`, a 64-byte line at a time. An
+  // address, not a pointer: the range may pass the end of the array it reads ahead in.
+  static void prefetch_bytes(uintptr_t begin, int bytes) {
+    for (int i = 0; i < bytes; i += 64) __builtin_prefetch(reinterpret_cast<const void*>(begin + uintptr_t(i)), 0, 3);
+  }
   static constexpr int MR = Tr::MR, NRV = Tr::NRV, NR = NRV * W, KC = Tr::KC, TT = Tr::TT;
   static_assert(KC % 8 == 0 && KC % TT == 0, "K block is a multiple of the transpose tile");
 
@@ -442,7 +448,8 @@ struct Body {
       V x[NV];
       // The row's pixels two chunks on: the chunk reads c_in rows a plane apart, more streams
       // than the hardware prefetchers follow (bench_kernels head.4: twice as fast with this).
-      for (int j = 0; j < NV * W; j += 64 / int(sizeof(float))) __builtin_prefetch(in + ci * in_plane + p + 2 * NV * W + j);
+      prefetch_bytes(reinterpret_cast<uintptr_t>(in + ci * in_plane + p) + 2 * NV * W * sizeof(float),
+                     NV * W * int(sizeof(float)));
       for (int v = 0; v < NV; v++) {
         x[v] = V::load_unaligned(in + ci * in_plane + p + v * W);
         if (a.relu_input) x[v] = xsimd::max(x[v], V(0.0f));
@@ -532,8 +539,7 @@ struct Body {
           if (kx == 0 && ci + kConvPrefetchChannels < a.c_in) {
             const uintptr_t ahead = reinterpret_cast<uintptr_t>(src + std::max(0, ix0)) +
                                     uintptr_t(kConvPrefetchChannels * in_plane) * sizeof(float);
-            for (int i = 0; i < (len * s + 16) * int(sizeof(float)); i += 64)
-              __builtin_prefetch(reinterpret_cast<const void*>(ahead + uintptr_t(i)), 0, 3);
+            prefetch_bytes(ahead, (len * s + 16) * int(sizeof(float)));
           }
           if (s == 1) {
             // valid i: 0 <= ix0 + i < w_in
@@ -799,9 +805,6 @@ struct Body {
   // q, k, v projections' output): the hardware prefetchers do not follow them, so the bf16
   // preparation, which reads them a row at a time, fetches kAttPrefetchRows rows ahead.
   static constexpr int kAttPrefetchRows = 8;
-  static void prefetch_row(const float* p, int n) {  // n floats from p, a 64-byte line at a time
-    for (int i = 0; i < n; i += 16) __builtin_prefetch(p + i, 0, 3);
-  }
 
   static size_t att_thread_floats(int n_k, int hd) {
     const size_t nkp = size_t((n_k + BK - 1) / BK) * BK;
@@ -875,7 +878,8 @@ struct Body {
             const float* ks = a.k + int64_t(key0) * a.ldk + h * hd;
             if constexpr (PAIRS) {  // the rows as pairs in vr (free until v is packed), transposed
               for (int r = 0; r < nkey; r++) {
-                if (r + kAttPrefetchRows < nkey) prefetch_row(ks + int64_t(r + kAttPrefetchRows) * a.ldk, hd);
+                if (r + kAttPrefetchRows < nkey)
+                  prefetch_bytes(reinterpret_cast<uintptr_t>(ks + int64_t(r + kAttPrefetchRows) * a.ldk), hd * int(sizeof(float)));
                 for (int d = 0; d < hd; d += W)
                   Tr::store_bf16(V::load_unaligned(ks + int64_t(r) * a.ldk + d), vr + r * (hd / 2) + d / 2);
               }
@@ -892,7 +896,7 @@ struct Body {
             for (int i = 0; 2 * i < nk; i++) {
               const float* v0 = a.v + int64_t(2 * i) * a.ldv + h * hd;
               for (int r = 2 * i + kAttPrefetchRows; r < std::min(nk, 2 * i + kAttPrefetchRows + 2); r++)
-                prefetch_row(a.v + int64_t(r) * a.ldv + h * hd, hd);
+                prefetch_bytes(reinterpret_cast<uintptr_t>(a.v + int64_t(r) * a.ldv + h * hd), hd * int(sizeof(float)));
               const float* v1 = 2 * i + 1 < nk ? v0 + a.ldv : nullptr;
               for (int d = 0; d < hd; d += W) Tr::interleave_bf16(v0 + d, v1 ? v1 + d : nullptr, vr + size_t(i) * hd + d);
             }

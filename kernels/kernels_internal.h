@@ -128,11 +128,26 @@ struct StealRanges {
     std::atomic<uint64_t> v;  // front << 32 | back, items below 2^32
   };
   Range r[kMax];
+  std::atomic<int> once{0};  // start_once(): 0 not started, 1 being set up, 2 set up
   // Teams above kMax threads: nothing is stored, and drain() runs the plain static split.
   void start(int t, int nt, int64_t n) {
     if (nt > kMax) return;
     const uint64_t u0 = uint64_t(n * t / nt), u1 = uint64_t(n * (t + 1) / nt);
     r[t].v.store(u0 << 32 | u1, std::memory_order_relaxed);
+  }
+  // In place of start() and the barrier: the first thread to arrive sets up every range, the
+  // others wait for those few stores only, so a thread that arrives late finds its range
+  // already being taken from the back.
+  void start_once(int nt, int64_t n) {
+    if (nt > kMax) return;
+    int expected = 0;
+    if (once.compare_exchange_strong(expected, 1, std::memory_order_acquire)) {
+      for (int t = 0; t < nt; t++) start(t, nt, n);
+      once.store(2, std::memory_order_release);
+    } else {
+      while (once.load(std::memory_order_acquire) != 2) {
+      }
+    }
   }
   // f(lo, hi) for every run this thread takes; after start(n) and a barrier (n: the same).
   template <class F>

@@ -374,7 +374,7 @@ struct Q8Gemm {
     const int64_t np = (N + NR - 1) / NR;
     const int nkb = int((nbk + KCB - 1) / KCB);
     const int kcb = int((nbk + nkb - 1) / nkb);
-    WorkCounter row_groups;
+    StealRanges row_groups;
     StealRanges panels;
 #pragma omp parallel num_threads(threads_for(double(M) * N * K / 4))
     {
@@ -385,10 +385,13 @@ struct Q8Gemm {
       const bool shared = np >= int64_t(kMinUnitsPerThread) * nt;
       // (start() before the quantizer's barrier, which then serves both, and drain() after.)
       if (shared) panels.start(t, nt, np);
-      if (x) {  // rows in groups of 8 from the shared counter
-        for (int64_t g = row_groups.take(); g * 8 < M; g = row_groups.take())
-          for (int64_t m = g * 8; m < std::min(M, g * 8 + 8); m++)
+      if (x) {  // rows in groups of 8, a contiguous range of them per thread
+        const int64_t groups = (M + 7) / 8;
+        row_groups.start_once(nt, groups);
+        row_groups.drain(t, nt, groups, 4, 1, [&](int64_t lo, int64_t hi) {
+          for (int64_t m = lo * 8; m < std::min(M, hi * 8); m++)
             quantize_row(x + m * ldx, nbk, qa.q + m * qa.Kp, qa.d + m * nbk);
+        });
       }
       if (x || shared) {
 #pragma omp barrier

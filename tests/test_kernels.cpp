@@ -15,6 +15,7 @@
 #include <functional>
 #include <random>
 #include <string>
+#include <atomic>
 #include <thread>
 #include <vector>
 
@@ -589,6 +590,47 @@ TEST_CASE("work sharing: stolen ranges hand out every item once, owners front to
         sr.share(t, big, 300, 4, 8, f);
     }
     for (int i = 0; i < 300; i++) CHECK_MESSAGE(seen_big[size_t(i)] == 1, "item " << i);
+  }
+}
+
+TEST_CASE("work sharing: start_once sets up every range, so a late thread's items are taken by the others") {
+  // One thread of three arrives: start_once() gives it the whole setup, and draining with
+  // min_steal 1 it takes its own items, then every other range's from the back.
+  {
+    k::StealRanges sr;
+    const int nt = 3;
+    const int64_t n = 20;
+    sr.start_once(nt, n);
+    std::vector<int> seen(n, 0);
+    sr.drain(0, nt, n, 2, 1, [&](int64_t lo, int64_t hi) {
+      for (int64_t i = lo; i < hi; i++) seen[size_t(i)]++;
+    });
+    for (int64_t i = 0; i < n; i++) CHECK_MESSAGE(seen[size_t(i)] == 1, "item " << i);
+    for (int t : {1, 2}) {  // the late ones: start_once() returns (set up already), nothing left
+      sr.start_once(nt, n);
+      int64_t lo, hi;
+      CHECK_FALSE(sr.take(t, nt, 2, 1, &lo, &hi));
+    }
+  }
+  // Four real threads, each start_once() then drain(): every item exactly once.
+  for (int rep = 0; rep < 20; rep++) {
+    k::StealRanges sr;
+    const int nt = 4;
+    const int64_t n = 1000;
+    std::vector<std::atomic<int>> seen(n);
+    for (auto& s : seen) s = 0;
+    std::vector<std::thread> team;
+    for (int t = 0; t < nt; t++)
+      team.emplace_back([&, t] {
+        sr.start_once(nt, n);
+        sr.drain(t, nt, n, 3, 1, [&](int64_t lo, int64_t hi) {
+          for (int64_t i = lo; i < hi; i++) seen[size_t(i)]++;
+        });
+      });
+    for (auto& th : team) th.join();
+    int wrong = 0;
+    for (int64_t i = 0; i < n; i++) wrong += seen[size_t(i)] != 1;
+    CHECK(wrong == 0);
   }
 }
 

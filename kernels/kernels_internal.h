@@ -121,7 +121,7 @@ constexpr int kMinUnitsPerThread = 4;
 // consecutive items share set-up (attention: one K^T per head): an owner's items stay
 // consecutive, and a thief pays the set-up of what it takes. Batches keep the atomic (a full
 // fence on x86) rare. Inside a parallel region every thread calls share() (or start(), a
-// barrier of its own, then drain()).
+// barrier of its own, then drain(); or start_once() then drain(), with no barrier).
 struct StealRanges {
   static constexpr int kMax = 64;
   struct alignas(64) Range {  // one cache line each: owners do not disturb one another
@@ -149,7 +149,8 @@ struct StealRanges {
       }
     }
   }
-  // f(lo, hi) for every run this thread takes; after start(n) and a barrier (n: the same).
+  // f(lo, hi) for every run this thread takes; after start(n) and a barrier, or after
+  // start_once(n) (n: the same).
   template <class F>
   void drain(int t, int nt, int64_t n, int64_t batch, int64_t min_steal, F&& f) {
     if (nt > kMax) {

@@ -16,7 +16,6 @@
 namespace mut3r {
 namespace kernels {
 
-uint16_t fp32_to_fp16_bits(float f);
 float fp16_bits_to_fp32(uint16_t h);
 
 // Q8_0: GGUF's block of 32 int8 values with one fp16 scale (34 bytes).
@@ -31,6 +30,34 @@ static_assert(sizeof(BlockQ8_0) == 34, "Q8_0 block is 34 bytes");
 // out-of-line copy would be a weak symbol, and the linker could keep the one compiled with
 // AVX-512 or dotprod flags for every caller.
 #define MUT3R_ALWAYS_INLINE inline __attribute__((always_inline))
+
+// IEEE half, round to nearest even (inline: the int8 convolution's quantizer converts a scale
+// per block).
+MUT3R_ALWAYS_INLINE uint16_t fp32_to_fp16_bits(float f) {
+  uint32_t x;
+  std::memcpy(&x, &f, 4);
+  const uint32_t sign = (x >> 16) & 0x8000u;
+  const uint32_t ax = x & 0x7fffffffu;
+  if (ax >= 0x7f800000u) {  // inf or nan
+    return uint16_t(sign | 0x7c00u | (ax > 0x7f800000u ? 0x200u : 0u));
+  }
+  if (ax >= 0x477ff000u) return uint16_t(sign | 0x7c00u);  // rounds to >= 65520: inf
+  if (ax < 0x38800000u) {                                    // subnormal half or zero
+    if (ax < 0x33000000u) return uint16_t(sign);             // < 2^-25: rounds to 0
+    const uint32_t e = ax >> 23;
+    uint32_t m = (ax & 0x7fffffu) | 0x800000u;
+    const uint32_t shift = 126 - e;  // 14..24 (value = m * 2^(e-150); half ulp 2^-24)
+    uint32_t h = m >> shift;
+    const uint32_t rem = m & ((1u << shift) - 1);
+    const uint32_t half = 1u << (shift - 1);
+    if (rem > half || (rem == half && (h & 1))) h++;
+    return uint16_t(sign | h);
+  }
+  uint32_t h = ((ax >> 13) - (112u << 10));  // rebias exponent 127 -> 15
+  const uint32_t rem = ax & 0x1fffu;
+  if (rem > 0x1000u || (rem == 0x1000u && (h & 1))) h++;
+  return uint16_t(sign | h);
+}
 
 // GELU with the exact erf, as the original (the scalar form every kernel's tail uses).
 MUT3R_ALWAYS_INLINE float gelu_exact(float v) { return 0.5f * v * (1.0f + std::erf(v * 0.70710678118654752440f)); }

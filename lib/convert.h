@@ -45,6 +45,8 @@ std::vector<std::string> effective_keep_patterns(const ConvertOptions& opt);
 Status check_keep_patterns(const std::vector<std::string>& keep, std::string* err);
 // The type the converter stores `spec` as under `opt` (patterns assumed valid).
 GgmlType storage_type(const TensorSpec& spec, const ConvertOptions& opt);
+// Convolutions with fewer outputs stay f32 under --type q8_0 (see storage_type).
+constexpr int64_t kQ8ConvMinOutputs = 8;
 // f32 values of `spec` (PyTorch order) -> its bytes stored as `type` (row rule already
 // checked), in the layout of stored_shape(spec, type).
 void encode_tensor(const float* x, const TensorSpec& spec, GgmlType type,

@@ -40,7 +40,7 @@ void usage(std::FILE* f) {
                "                   biases, tokens and positional data stay f32; q8_0 matrices\n"
                "                   whose rows are not a multiple of 32, f16. Convolutions: q8_0\n"
                "                   (tap-major) with q8_0 when their input channels are a\n"
-               "                   multiple of 32 and they have at least 8 outputs, else f32.\n"
+               "                   multiple of 32 (not a 1x1 with fewer than 6 outputs), else f32.\n"
                "  --keep PATTERNS  comma-separated globs of GGUF tensor names kept one step more\n"
                "                   precise (q8_0 -> f16, f16 -> f32; convolutions f32), or at\n"
                "                   the type a pattern names (GLOB=f32 or GLOB=f16). Replaces\n"

@@ -224,13 +224,15 @@ GgmlType storage_type(const TensorSpec& spec, const ConvertOptions& opt) {
     if (fnmatch(glob.c_str(), spec.name.c_str(), 0) == 0)
       return forced ? t : conv ? GgmlType::f32 : more_precise(opt.type);
   }
-  // Tap-major blocks: 32 input channels at one tap. Below kQ8ConvMinOutputs outputs (the DPT
-  // heads' last 1x1, 4) the f32 kernel's few-output path is faster than the int8 one
-  // (bench_kernels --only conv, head.4), so those stay f32 even with --keep none.
-  if (conv)
-    return spec.shape.size() == 4 && spec.shape[1] % 32 == 0 && spec.shape[0] >= kQ8ConvMinOutputs
-               ? GgmlType::q8_0
-               : GgmlType::f32;
+  // Tap-major blocks: 32 input channels at one tap. A 1x1 convolution with fewer than
+  // kQ8Conv1x1MinOutputs outputs (the DPT heads' last, 4) runs faster on the f32 kernel's
+  // few-output path than on the int8 one (bench_kernels --only conv, head.4), so it stays f32
+  // even with --keep none.
+  if (conv) {
+    if (spec.shape.size() != 4 || spec.shape[1] % 32 != 0) return GgmlType::f32;
+    const bool few_out_1x1 = spec.shape[2] == 1 && spec.shape[3] == 1 && spec.shape[0] < kQ8Conv1x1MinOutputs;
+    return few_out_1x1 ? GgmlType::f32 : GgmlType::q8_0;
+  }
   if (opt.type == GgmlType::q8_0 && (spec.shape.empty() || spec.shape.back() % 32 != 0))
     return GgmlType::f16;  // rows do not split into blocks of 32
   return opt.type;

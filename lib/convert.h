@@ -45,8 +45,9 @@ std::vector<std::string> effective_keep_patterns(const ConvertOptions& opt);
 Status check_keep_patterns(const std::vector<std::string>& keep, std::string* err);
 // The type the converter stores `spec` as under `opt` (patterns assumed valid).
 GgmlType storage_type(const TensorSpec& spec, const ConvertOptions& opt);
-// Convolutions with fewer outputs stay f32 under --type q8_0 (see storage_type).
-constexpr int64_t kQ8ConvMinOutputs = 8;
+// 1x1 convolutions with fewer outputs stay f32 under --type q8_0 (see storage_type): the
+// f32 kernels' few-output path (outputs below their micro-tile's 6 rows).
+constexpr int64_t kQ8Conv1x1MinOutputs = 6;
 // f32 values of `spec` (PyTorch order) -> its bytes stored as `type` (row rule already
 // checked), in the layout of stored_shape(spec, type).
 void encode_tensor(const float* x, const TensorSpec& spec, GgmlType type,

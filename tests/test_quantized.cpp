@@ -185,7 +185,8 @@ TEST_CASE("storage policy of the converted files") {
         const mut3r::GgufTensor* t = q8.tensor(s.name);
         REQUIRE(t);
         const bool kept = s.name.find(".head.4.") != std::string::npos;
-        const bool q8_conv = s.shape[1] % 32 == 0 && s.shape[0] >= mut3r::kQ8ConvMinOutputs && !kept;
+        const bool few_out_1x1 = s.shape[2] == 1 && s.shape[0] < mut3r::kQ8Conv1x1MinOutputs;
+        const bool q8_conv = s.shape[1] % 32 == 0 && !few_out_1x1 && !kept;
         CHECK(t->type == (q8_conv ? GgmlType::q8_0 : GgmlType::f32));
         CHECK(t->shape == mut3r::stored_shape(s, t->type));
         CHECK(type_of(f16, s.name) == GgmlType::f32);
@@ -212,8 +213,9 @@ TEST_CASE("storage_type: keep patterns, explicit types, the block rule") {
   const TensorSpec conv{"head.dpt_self.head.0.weight", {16, 32, 3, 3}, TensorUse::conv};
   const TensorSpec conv_odd{"head.dpt_self.head.0.weight", {16, 48, 3, 3}, TensorUse::conv};
   const TensorSpec conv_last{"head.dpt_self.head.4.weight", {4, 32, 1, 1}, TensorUse::conv};
-  const TensorSpec conv_few{"head.dpt_self.head.2.weight", {7, 32, 3, 3}, TensorUse::conv};
-  const TensorSpec conv_eight{"head.dpt_self.head.2.weight", {8, 32, 1, 1}, TensorUse::conv};
+  const TensorSpec conv_few{"head.dpt_self.head.2.weight", {5, 32, 1, 1}, TensorUse::conv};
+  const TensorSpec conv_six{"head.dpt_self.head.2.weight", {6, 32, 1, 1}, TensorUse::conv};
+  const TensorSpec conv_few_3x3{"head.dpt_self.head.2.weight", {4, 32, 3, 3}, TensorUse::conv};
   const TensorSpec bias{"dec_blocks.0.attn.qkv.bias", {96}, TensorUse::param};
   CHECK(mut3r::storage_type(qkv, q8) == GgmlType::q8_0);
   CHECK(mut3r::storage_type(odd, q8) == GgmlType::f16);  // 48 is not a multiple of 32
@@ -224,8 +226,9 @@ TEST_CASE("storage_type: keep patterns, explicit types, the block rule") {
   CHECK(mut3r::stored_shape(conv, GgmlType::q8_0) == std::vector<int64_t>{16, 3, 3, 32});
   CHECK(mut3r::stored_shape(conv, GgmlType::f32) == conv.shape);
   CHECK(mut3r::storage_type(bias, q8) == GgmlType::f32);
-  CHECK(mut3r::storage_type(conv_few, q8) == GgmlType::f32);    // 7 outputs: the f32 kernel's
-  CHECK(mut3r::storage_type(conv_eight, q8) == GgmlType::q8_0);  // few-output path is faster
+  CHECK(mut3r::storage_type(conv_few, q8) == GgmlType::f32);       // 1x1, 5 outputs: the f32
+  CHECK(mut3r::storage_type(conv_six, q8) == GgmlType::q8_0);      // few-output path is faster
+  CHECK(mut3r::storage_type(conv_few_3x3, q8) == GgmlType::q8_0);  // only 1x1 has that path
   q8.keep_given = true;  // an empty list: nothing kept; the patch embedding's 16-wide rows: f16
   CHECK(mut3r::storage_type(pe, q8) == GgmlType::f16);
   CHECK(mut3r::storage_type(conv_last, q8) == GgmlType::f32);  // 4 outputs, even unkept

@@ -86,7 +86,7 @@ void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
   // 1. The weights as the GEMM's activation side; each input pixel's channels to Q8_0 blocks
   //    (ReLU first if asked).
   const int64_t nq = (p.in_pix + kQuantPixels - 1) / kQuantPixels;
-  WorkCounter next_group;
+  StealRanges groups;
 #pragma omp parallel num_threads(threads_for(double(p.in_pix + a.c_out) * p.K))
   {
     const int t = team_id(), nt = team_size();
@@ -96,10 +96,11 @@ void conv2d_q8(const Conv2dArgs& a, const IsaTable& isa) {
     wr.q += lo * wa.Kp;
     wr.d += lo * nbk;
     isa.q8_act_from_blocks(static_cast<const BlockQ8_0*>(a.weight.data) + lo * nbk, hi - lo, nbk, wr);
-    for (int64_t g = next_group.take(); g < nq; g = next_group.take()) {
-      const int64_t p0 = g * kQuantPixels, np = std::min(kQuantPixels, p.in_pix - p0);
+    groups.start_once(nt, nq);
+    groups.drain(t, nt, nq, 1, 1, [&](int64_t g0, int64_t g1) {
+      const int64_t p0 = g0 * kQuantPixels, np = std::min(g1 * kQuantPixels, p.in_pix) - p0;
       isa.q8_quantize_planes(a.in + p0, in_plane, np, nbc, a.relu_input, qin + p0 * nbc);
-    }
+    });
   }
 
   // 2. [Cout, pixels] = weights . (pixels under the taps)^T, into the output planes.

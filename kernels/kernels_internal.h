@@ -129,26 +129,31 @@ inline int team_size() {
   return 1;
 #endif
 }
-// Units of a parallel loop handed out in turn from a counter shared by the team (declared
-// before the parallel region): a thread on a faster core takes more of them. Cores are often
-// unequal (big and little cores; a core whose sibling or neighbour is busy with something
-// else), and an even static split leaves the fast ones waiting for the slowest. A unit's
-// arithmetic does not depend on the thread that runs it, so results do not change with the
-// assignment.
+// Dynamic units pay when each thread gets several of them; below that, the static split.
+constexpr int kMinUnitsPerThread = 4;
+
+// Units handed out in turn from a counter shared by the team (declared before the parallel
+// region). Only the transposed convolution's panels: there contiguous ranges (StealRanges,
+// below) measured slower (bench_kernels --only conv, convT 192 -> 192 from 24 x 32: 0.91-0.94
+// ms with the counter, 1.19 with ranges, 1.7 with a static interleave).
 struct WorkCounter {
   std::atomic<int64_t> next{0};
   MUT3R_ALWAYS_INLINE int64_t take() { return next.fetch_add(1, std::memory_order_relaxed); }
 };
-// Dynamic units pay when each thread gets several of them; below that, the static split.
-constexpr int kMinUnitsPerThread = 4;
 
+// The heavy loops' work sharing. Cores are often unequal (big and little cores; a core whose
+// sibling or neighbour is busy with something else), and an even static split leaves the fast
+// ones waiting for the slowest; a counter handing units out in turn scatters neighbouring
+// units over the cores (and makes each unit an atomic on a line every core writes).
 // Items 0..n-1 in contiguous ranges, one per thread (the static split); a thread takes runs
 // of up to `batch` items from the front of its own range, and when that is empty from the back
 // of the fullest other one if at least min_steal items are left there. For loops whose
 // consecutive items share set-up (attention: one K^T per head): an owner's items stay
 // consecutive, and a thief pays the set-up of what it takes. Batches keep the atomic (a full
 // fence on x86) rare. Inside a parallel region every thread calls share() (or start(), a
-// barrier of its own, then drain(); or start_once() then drain(), with no barrier).
+// barrier of its own, then drain(); or start_once() then drain(), with no barrier). A unit's
+// arithmetic does not depend on the thread that runs it, so results do not change with the
+// assignment.
 struct StealRanges {
   static constexpr int kMax = 64;
   struct alignas(64) Range {  // one cache line each: owners do not disturb one another

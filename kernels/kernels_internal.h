@@ -134,8 +134,8 @@ constexpr int kMinUnitsPerThread = 4;
 
 // Units handed out in turn from a counter shared by the team (declared before the parallel
 // region). Only the transposed convolution's panels: there contiguous ranges (StealRanges,
-// below) measured slower (bench_kernels --only conv, convT 192 -> 192 from 24 x 32: 0.91-0.94
-// ms with the counter, 1.19 with ranges, 1.7 with a static interleave).
+// below) and a static interleave both measured slower (bench_kernels --only conv, convT 192 ->
+// 192 from 24 x 32).
 struct WorkCounter {
   std::atomic<int64_t> next{0};
   MUT3R_ALWAYS_INLINE int64_t take() { return next.fetch_add(1, std::memory_order_relaxed); }

@@ -908,6 +908,9 @@ struct Body {
           cur = h;
         }
         const int q0 = qb * BQ, nq = std::min(BQ, a.n_q - q0);
+        // The next query block's rows (a page or more apart, as k's), fetched while this one runs.
+        for (int i = q0 + BQ; i < std::min(a.n_q, q0 + 2 * BQ); i++)
+          prefetch_bytes(reinterpret_cast<uintptr_t>(a.q + int64_t(i) * a.ldq + h * hd), hd * int(sizeof(float)));
         const float* qr[BQ];
         float mrow[BQ], lrow[BQ], alpha[BQ], gq[BQ];
         V lsum[BQ];  // each row's running sum of exponentials, reduced after the last block

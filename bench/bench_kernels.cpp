@@ -229,6 +229,9 @@ void bench_attention(const char* only) {
   const A shapes[] = {
       {197, 197, 12, 64, kNone, "224 dec self"},
       {197, 197, 16, 64, kNone, "224 enc self"},
+      {768, 197, 12, 64, kNone, "224 state x image"},
+      {197, 768, 12, 64, kNone, "224 image x state"},
+      {768, 768, 12, 64, kNone, "224 state self"},
       {769, 769, 12, 64, kNone, "512 dec self"},
       {769, 769, 12, 64, kGates, "512 dec self, 3 gates"},
       {769, 769, 12, 64, kGatesProbe, "512 dec self, 3 gates+probe"},

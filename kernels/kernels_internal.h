@@ -147,7 +147,8 @@ struct WorkCounter {
 // units over the cores (and makes each unit an atomic on a line every core writes).
 // Items 0..n-1 in contiguous ranges, one per thread (the static split); a thread takes runs
 // of up to `batch` items from the front of its own range, and when that is empty from the back
-// of the fullest other one if at least min_steal items are left there. For loops whose
+// of the fullest other one if at least min_steal items are left there (up to `batch` of them,
+// and at most half, so that large batches still end level). For loops whose
 // consecutive items share set-up (attention: one K^T per head): an owner's items stay
 // consecutive, and a thief pays the set-up of what it takes. Batches keep the atomic (a full
 // fence on x86) rare. Inside a parallel region every thread calls share() (or start(), a
@@ -221,7 +222,8 @@ struct StealRanges {
         if (b > f && b - f >= uint64_t(min_steal) && b - f > most) { most = b - f; best = j; w = x; }
       }
       if (best < 0) return false;
-      const uint64_t k = std::min<uint64_t>(uint64_t(batch), most);
+      // At most half of what is left: the owner, busy with its own run, keeps the other half.
+      const uint64_t k = std::min<uint64_t>(uint64_t(batch), (most + 1) / 2);
       if (r[best].v.compare_exchange_weak(w, w - k, std::memory_order_relaxed)) {
         *lo = int64_t(w & 0xffffffffu) - int64_t(k);
         *hi = int64_t(w & 0xffffffffu);

@@ -90,6 +90,10 @@ struct Body {
   static void prefetch_bytes(uintptr_t begin, int bytes) {
     for (int i = 0; i < bytes; i += 64) __builtin_prefetch(reinterpret_cast<const void*>(begin + uintptr_t(i)), 0, 3);
   }
+  // The same, for lines about to be written (held exclusive: the stores do not wait for them).
+  static void prefetch_bytes_for_write(uintptr_t begin, int bytes) {
+    for (int i = 0; i < bytes; i += 64) __builtin_prefetch(reinterpret_cast<const void*>(begin + uintptr_t(i)), 1, 3);
+  }
   static constexpr int MR = Tr::MR, NRV = Tr::NRV, NR = NRV * W, KC = Tr::KC, TT = Tr::TT;
   static_assert(KC % 8 == 0 && KC % TT == 0, "K block is a multiple of the transpose tile");
 
@@ -908,9 +912,12 @@ struct Body {
           cur = h;
         }
         const int q0 = qb * BQ, nq = std::min(BQ, a.n_q - q0);
-        // The next query block's rows (a page or more apart, as k's), fetched while this one runs.
-        for (int i = q0 + BQ; i < std::min(a.n_q, q0 + 2 * BQ); i++)
+        // The next query block's rows (a page or more apart, as k's) and its output rows,
+        // fetched while this one runs.
+        for (int i = q0 + BQ; i < std::min(a.n_q, q0 + 2 * BQ); i++) {
           prefetch_bytes(reinterpret_cast<uintptr_t>(a.q + int64_t(i) * a.ldq + h * hd), hd * int(sizeof(float)));
+          prefetch_bytes_for_write(reinterpret_cast<uintptr_t>(a.out + int64_t(i) * a.ldo + h * hd), hd * int(sizeof(float)));
+        }
         const float* qr[BQ];
         float mrow[BQ], lrow[BQ], alpha[BQ], gq[BQ];
         V lsum[BQ];  // each row's running sum of exponentials, reduced after the last block
@@ -1027,9 +1034,11 @@ struct Body {
           for (int64_t c = lo; c < hi; c++) run_chunk(c);
         });
       } else {
-        // Runs of 4 query blocks; a thief transposes K for its first item of a head, worth a
-        // few query blocks, so it leaves a range with fewer than 8 to its owner.
-        ranges.share(t, nt, n_items, 4, 8, run_items);
+        // Runs of 16 query blocks (each take is a fence, which waits for the output stores of
+        // the run before: with 4, a few percent of the 197-key attentions); a thief transposes
+        // K for its first item of a head, worth a few query blocks, so it leaves a range with
+        // fewer than 8 to its owner.
+        ranges.share(t, nt, n_items, 16, 8, run_items);
       }
     }
     if (probe)  // in chunk order: the same bits whoever ran which chunk

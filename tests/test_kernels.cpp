@@ -568,6 +568,21 @@ TEST_CASE("work sharing: stolen ranges hand out every item once, owners front to
   }
   for (int64_t i = 0; i < n; i++) CHECK_MESSAGE(seen[size_t(i)] == 1, "item " << i);
 
+  // Batches larger than half a range: a thief takes at most half of what is left (rounded
+  // up), so the owner's share and the thief's end about together. Two threads over 40 items.
+  {
+    k::StealRanges s2;
+    for (int t = 0; t < 2; t++) s2.start(t, 2, 40);
+    std::vector<std::pair<int64_t, int64_t>> runs;
+    while (s2.take(0, 2, 16, 8, &lo, &hi)) runs.push_back({lo, hi});
+    const std::vector<std::pair<int64_t, int64_t>> expect = {{0, 16}, {16, 20}, {30, 40}, {25, 30}};
+    CHECK(runs == expect);
+    REQUIRE(s2.take(1, 2, 16, 8, &lo, &hi));  // the owner's 5 left
+    CHECK(lo == 20);
+    CHECK(hi == 25);
+    CHECK_FALSE(s2.take(1, 2, 16, 8, &lo, &hi));
+  }
+
   // Teams larger than kMax: share() gives each thread its static range (no barrier, nothing
   // stolen), so it can be driven from one thread too.
   // The same split from start() then drain(), as the int8 GEMM calls them around its own

@@ -146,8 +146,8 @@ void self_attention_forward(Ctx& c, float* x, const Normed& xn, int n, const Att
   float* qkv = c.alloc(size_t(n) * 3 * C);
   float* o = c.alloc(size_t(n) * C);
   linear(c, xn, n, W.qkv, qkv, 3 * C);
-  rope(c, qkv, n, 3 * C, heads, hd, pos, fp16);      // q
-  rope(c, qkv + C, n, 3 * C, heads, hd, pos, fp16);  // k
+  // q and k in one pass: k's heads follow q's in each row, at the same positions.
+  rope(c, qkv, n, 3 * C, 2 * heads, hd, pos, fp16);
   if (tag) c.report(tag, 0, qkv, size_t(n) * 3 * C);
   attention(c, n, n, heads, hd, qkv, 3 * C, qkv + C, 3 * C, qkv + 2 * C, 3 * C, o, C, g,
             attention_bf16(c, {&W.qkv}));

@@ -200,6 +200,20 @@ float fp16_round(float x);   // float -> IEEE half (round to nearest even) -> fl
 int max_threads();           // threads the kernels use, for the calling thread
 void set_threads(int n);     // for the calling thread; 0 = OpenMP default
 
+// fn(ctx, lo, hi) over [0, n) in contiguous ranges, one per thread of the kernels' team
+// (max_threads()), or all of it on the calling thread when n * cost_per_item (about the
+// multiply-adds or bytes an item costs) is too small to wake the team. For the library's own
+// loops: each item must be independent of the others. No allocation.
+void parallel_for(int64_t n, double cost_per_item, void (*fn)(void* ctx, int64_t lo, int64_t hi),
+                  void* ctx);
+template <class F>
+void parallel_for(int64_t n, double cost_per_item, F&& f) {
+  parallel_for(n, cost_per_item,
+               [](void* ctx, int64_t lo, int64_t hi) { (*static_cast<F*>(ctx))(lo, hi); }, &f);
+}
+// dst[0, n) = src[0, n), shared over the team (a few MiB at a time: the decoder's state).
+void copy_floats(float* dst, const float* src, size_t n);
+
 // --- instruction-set variants -------------------------------------------------------------
 //
 // Every entry point above has one implementation per instruction-set variant; the best one

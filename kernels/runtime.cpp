@@ -1,4 +1,5 @@
 // Thread control and fp16 conversions shared by all kernels.
+#include <algorithm>
 #include <cstdint>
 #include <cstring>
 
@@ -31,6 +32,25 @@ void set_threads(int n) {
 #ifdef _OPENMP
   if (n > 0) omp_set_num_threads(n);
 #endif
+}
+
+void parallel_for(int64_t n, double cost_per_item, void (*fn)(void*, int64_t, int64_t), void* ctx) {
+  if (n <= 0) return;
+#pragma omp parallel num_threads(std::max(1, std::min<int>(threads_for(double(n) * cost_per_item), int(std::min<int64_t>(n, max_threads())))))
+  {
+    int64_t lo, hi;
+    split_range(n, team_id(), team_size(), 1, &lo, &hi);
+    if (lo < hi) fn(ctx, lo, hi);
+  }
+}
+
+void copy_floats(float* dst, const float* src, size_t n) {
+  // 16 KiB a unit; a copy below 128 KiB stays on the calling thread (threads_for).
+  constexpr size_t kUnit = 4096;
+  parallel_for(int64_t((n + kUnit - 1) / kUnit), double(kUnit), [&](int64_t lo, int64_t hi) {
+    const size_t b = size_t(lo) * kUnit, e = std::min(n, size_t(hi) * kUnit);
+    std::memcpy(dst + b, src + b, (e - b) * sizeof(float));
+  });
 }
 
 float fp16_bits_to_fp32(uint16_t h) {

@@ -76,7 +76,7 @@ void linear(Ctx& c, const Normed& x, int64_t M, const LinearW& W, float* y, int6
 
 void copy(Ctx& c, float* dst, const float* src, size_t n) {
   if (c.plan()) return;
-  std::memcpy(dst, src, n * sizeof(float));
+  k::copy_floats(dst, src, n);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -474,15 +474,19 @@ void postprocess_map(Ctx& c, const float* raw_chw, MapKind kind, bool pos_z, flo
                      float* conf) {
   if (c.plan()) return;
   const size_t HW = size_t(c.H) * c.W;
-  for (size_t i = 0; i < HW; i++) {
-    if (kind == MapKind::rgb) {
-      for (int ch = 0; ch < 3; ch++) pts[i * 3 + ch] = rgb_act(raw_chw[ch * HW + i]);
-    } else {
-      const float r[3] = {raw_chw[i], raw_chw[HW + i], raw_chw[2 * HW + i]};
-      pts_act(r, pos_z, pts + i * 3);
-      conf[i] = conf_act(raw_chw[3 * HW + i]);
+  // Pixels shared over the threads (a few exponentials each: the 512x384 maps took 3 ms on
+  // one thread).
+  k::parallel_for(int64_t(HW), 64.0, [&](int64_t lo, int64_t hi) {
+    for (size_t i = size_t(lo); i < size_t(hi); i++) {
+      if (kind == MapKind::rgb) {
+        for (int ch = 0; ch < 3; ch++) pts[i * 3 + ch] = rgb_act(raw_chw[ch * HW + i]);
+      } else {
+        const float r[3] = {raw_chw[i], raw_chw[HW + i], raw_chw[2 * HW + i]};
+        pts_act(r, pos_z, pts + i * 3);
+        conf[i] = conf_act(raw_chw[3 * HW + i]);
+      }
     }
-  }
+  });
 }
 
 // Linear head: per-token MLP to C*p*p values, pixel-shuffled to [C, H, W].
@@ -496,14 +500,16 @@ void linear_head_forward(Ctx& c, const float* tokens, const MlpW& W, float* raw_
   linear(c, tokens, N, W.fc1.in(), W.fc1, h, Hd, k::Epilogue::gelu);
   linear(c, h, N, Hd, W.fc2, o, O);
   if (c.plan()) return;
-  for (int n = 0; n < N; n++) {
-    const int py = n / c.gw, px = n % c.gw;
-    for (int ch = 0; ch < C; ch++)
-      for (int i = 0; i < p; i++)
-        for (int j = 0; j < p; j++)
-          raw_chw[(size_t(ch) * c.H + py * p + i) * c.W + px * p + j] =
-              o[size_t(n) * O + (ch * p + i) * p + j];
-  }
+  k::parallel_for(N, double(O), [&](int64_t lo, int64_t hi) {
+    for (int n = int(lo); n < int(hi); n++) {
+      const int py = n / c.gw, px = n % c.gw;
+      for (int ch = 0; ch < C; ch++)
+        for (int i = 0; i < p; i++)
+          for (int j = 0; j < p; j++)
+            raw_chw[(size_t(ch) * c.H + py * p + i) * c.W + px * p + j] =
+                o[size_t(n) * O + (ch * p + i) * p + j];
+    }
+  });
 }
 
 // --- DPT ---

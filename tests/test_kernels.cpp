@@ -515,6 +515,42 @@ TEST_CASE("linear f32 / f16: the same bits on any thread count, every variant") 
   });
 }
 
+TEST_CASE("parallel_for runs every item once, in ranges; copy_floats copies exactly n floats") {
+  const int before = k::max_threads();
+  for (int t : {1, 2, 3}) {
+    CAPTURE(t);
+    k::set_threads(t);
+    for (int64_t n : {0, 1, 2, 7, 1000}) {
+      for (double cost : {1.0, 1e6}) {  // one thread (small work), then the whole team
+        CAPTURE(n); CAPTURE(cost);
+        std::vector<std::atomic<int>> seen(size_t(n) + 1);
+        for (auto& v : seen) v = 0;
+        std::atomic<int> calls{0};
+        k::parallel_for(n, cost, [&](int64_t lo, int64_t hi) {
+          CHECK(lo < hi);
+          calls++;
+          for (int64_t i = lo; i < hi; i++) seen[size_t(i)]++;
+        });
+        for (int64_t i = 0; i < n; i++) CHECK_MESSAGE(seen[size_t(i)] == 1, "item " << i);
+        CHECK(seen[size_t(n)] == 0);
+        CHECK(calls <= (cost > 1.0 ? std::min<int64_t>(t, n) : std::min<int64_t>(1, n)));
+      }
+    }
+    for (size_t n : {size_t(0), size_t(1), size_t(4095), size_t(4097), size_t(100003)}) {
+      CAPTURE(n);
+      const size_t guard = 8192;  // more than a copy unit: an overrun shows as values, not a crash
+      const auto src = randn(n + guard, 61);
+      std::vector<float> dst(n + guard, -7.0f);
+      k::copy_floats(dst.data(), src.data(), n);
+      CHECK(std::memcmp(dst.data(), src.data(), n * sizeof(float)) == 0);
+      size_t touched = 0;  // nothing past n
+      for (size_t i = n; i < n + guard; i++) touched += dst[i] != -7.0f;
+      CHECK(touched == 0);
+    }
+  }
+  k::set_threads(before);
+}
+
 TEST_CASE("set_threads is the calling thread's: another thread's setting leaves it alone") {
   // Streams stepped from two threads each set their count; a stream's attention scratch is
   // planned for its own, so one thread's setting must not reach the other.

@@ -474,8 +474,7 @@ void postprocess_map(Ctx& c, const float* raw_chw, MapKind kind, bool pos_z, flo
                      float* conf) {
   if (c.plan()) return;
   const size_t HW = size_t(c.H) * c.W;
-  // Pixels shared over the threads (a few exponentials each, a third of a million pixels in
-  // a 512x384 frame's maps).
+  // Pixels shared over the threads (a few exponentials each; 196,608 a map at 512x384).
   k::parallel_for(int64_t(HW), 64.0, [&](int64_t lo, int64_t hi) {
     for (size_t i = size_t(lo); i < size_t(hi); i++) {
       if (kind == MapKind::rgb) {

@@ -23,6 +23,8 @@
 //    type exif" text chunk.
 #include "mut3r/image.h"
 
+#include "kernels.h"
+
 #include <algorithm>
 #include <cerrno>
 #include <climits>
@@ -688,7 +690,7 @@ Status Preprocessor::plan_resize(int src_w, int src_h, int rw, int rh, ResampleF
   const bool need_h = rw != src_w, need_v = rh != src_h;
   if (need_v) {
     compute_pass(src_h, rh, crop_t, crop_h, f, &v_);
-    acc_.assign(size_t(crop_w) * 3, 0);
+    acc_.assign(size_t(crop_w) * 3 * kRowChunks, 0);
   }
   if (need_h) {
     compute_pass(src_w, rw, crop_l, crop_w, f, &h_);
@@ -703,7 +705,7 @@ Status Preprocessor::plan_resize(int src_w, int src_h, int rw, int rh, ResampleF
     }
     size_t bytes = size_t(tmp_rows_) * size_t(crop_w) * 3;
     tmp_.assign(bytes, 0);
-    planes_.assign(size_t(h_.src_hi - h_.src_lo) * 3, 0);
+    planes_.assign(size_t(h_.src_hi - h_.src_lo) * 3 * kRowChunks, 0);
   }
   (void)err;
   planned_ = true;
@@ -748,9 +750,17 @@ void Preprocessor::run_planned(const uint8_t* rgb, float* out_chw, uint8_t* out_
   const uint8_t* view;
   size_t view_stride;
   int view_row0;
+  // Band b of n rows: rows [n * b / kRowChunks, n * (b + 1) / kRowChunks).
+  auto band = [](int n, int64_t b) { return int(int64_t(n) * b / kRowChunks); };
   if (h_.active) {
-    horizontal_pass(rgb, size_t(src_w_) * 3, tmp_row0_, tmp_rows_, h_,
-                    planes_.data(), tmp_.data(), size_t(ow) * 3);
+    const size_t span3 = size_t(h_.src_hi - h_.src_lo) * 3, stride = size_t(ow) * 3;
+    kernels::parallel_for(kRowChunks, double(tmp_rows_) * double(ow) * 3 * 4, [&](int64_t lo, int64_t hi) {
+      for (int64_t b = lo; b < hi; b++) {
+        const int r0 = band(tmp_rows_, b), r1 = band(tmp_rows_, b + 1);
+        horizontal_pass(rgb, size_t(src_w_) * 3, tmp_row0_ + r0, r1 - r0, h_,
+                        planes_.data() + size_t(b) * span3, tmp_.data() + size_t(r0) * stride, stride);
+      }
+    });
     view = tmp_.data();
     view_stride = size_t(ow) * 3;
     view_row0 = tmp_row0_;
@@ -774,21 +784,25 @@ void Preprocessor::run_planned(const uint8_t* rgb, float* out_chw, uint8_t* out_
   };
   if (v_.active) {
     // Row by row: acc[x] += row_j[x] * k[j] over the taps, contiguous in x.
-    int32_t* acc = acc_.data();
     const size_t n = size_t(ow) * 3;
-    for (int y = 0; y < oh; y++) {
-      const int32_t* k = &v_.coef[size_t(y) * size_t(v_.ksize)];
-      const int cnt = v_.count[size_t(y)];
-      for (size_t x = 0; x < n; x++) acc[x] = 1 << (kPrecisionBits - 1);
-      for (int j = 0; j < cnt; j++) {
-        const uint8_t* __restrict row =
-            view + size_t(v_.first[size_t(y)] + j - view_row0) * view_stride;
-        const int32_t kj = k[j];
-        for (size_t x = 0; x < n; x++) acc[x] += int32_t(row[x]) * kj;
+    kernels::parallel_for(kRowChunks, double(oh) * double(n) * double(v_.ksize) / kRowChunks, [&](int64_t lo, int64_t hi) {
+      for (int64_t b = lo; b < hi; b++) {
+        int32_t* acc = acc_.data() + size_t(b) * n;
+        for (int y = band(oh, b); y < band(oh, b + 1); y++) {
+          const int32_t* k = &v_.coef[size_t(y) * size_t(v_.ksize)];
+          const int cnt = v_.count[size_t(y)];
+          for (size_t x = 0; x < n; x++) acc[x] = 1 << (kPrecisionBits - 1);
+          for (int j = 0; j < cnt; j++) {
+            const uint8_t* __restrict row =
+                view + size_t(v_.first[size_t(y)] + j - view_row0) * view_stride;
+            const int32_t kj = k[j];
+            for (size_t x = 0; x < n; x++) acc[x] += int32_t(row[x]) * kj;
+          }
+          for (int x = 0; x < ow; x++)
+            emit(y, x, clip8(acc[3 * x]), clip8(acc[3 * x + 1]), clip8(acc[3 * x + 2]));
+        }
       }
-      for (int x = 0; x < ow; x++)
-        emit(y, x, clip8(acc[3 * x]), clip8(acc[3 * x + 1]), clip8(acc[3 * x + 2]));
-    }
+    });
   } else {
     for (int y = 0; y < oh; y++) {
       const uint8_t* row = view + size_t(crop_t_ + y - view_row0) * view_stride;

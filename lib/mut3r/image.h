@@ -106,8 +106,11 @@ class Preprocessor {
   Pass h_, v_;
   int tmp_row0_ = 0, tmp_rows_ = 0;  // source rows held by the horizontal-pass intermediate
   std::vector<uint8_t> tmp_;          // the 8-bit intermediate (cropped columns only)
-  std::vector<uint8_t> planes_;       // one source row split into R, G, B planes
-  std::vector<int32_t> acc_;          // vertical-pass accumulators, one output row
+  // The passes run in kRowChunks bands of rows, shared over the kernels' threads, each band
+  // with its own planes and accumulators.
+  static constexpr int kRowChunks = 4;
+  std::vector<uint8_t> planes_;       // per band: one source row split into R, G, B planes
+  std::vector<int32_t> acc_;          // per band: vertical-pass accumulators, one output row
   float lut_[256];                   // u8 -> (u/255 - 0.5)/0.5 in float32
 };
 using PreprocessPlan = Preprocessor;

@@ -533,7 +533,8 @@ TEST_CASE("parallel_for runs every item once, in ranges; copy_floats copies exac
         });
         for (int64_t i = 0; i < n; i++) CHECK_MESSAGE(seen[size_t(i)] == 1, "item " << i);
         CHECK(seen[size_t(n)] == 0);
-        CHECK(calls <= (cost > 1.0 ? std::min<int64_t>(t, n) : std::min<int64_t>(1, n)));
+        // Small work on the calling thread alone; large work on the whole team, a range each.
+        CHECK(calls == std::min<int64_t>(cost > 1.0 ? k::max_threads() : 1, n));
       }
     }
     for (size_t n : {size_t(0), size_t(1), size_t(4095), size_t(4097), size_t(100003)}) {

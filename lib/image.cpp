@@ -754,7 +754,8 @@ void Preprocessor::run_planned(const uint8_t* rgb, float* out_chw, uint8_t* out_
   auto band = [](int n, int64_t b) { return int(int64_t(n) * b / kRowChunks); };
   if (h_.active) {
     const size_t span3 = size_t(h_.src_hi - h_.src_lo) * 3, stride = size_t(ow) * 3;
-    kernels::parallel_for(kRowChunks, double(tmp_rows_) * double(ow) * 3 * 4, [&](int64_t lo, int64_t hi) {
+    // cost per band: its rows x output values x taps, as the vertical pass's below
+    kernels::parallel_for(kRowChunks, double(tmp_rows_) * double(stride) * double(h_.ksize) / kRowChunks, [&](int64_t lo, int64_t hi) {
       for (int64_t b = lo; b < hi; b++) {
         const int r0 = band(tmp_rows_, b), r1 = band(tmp_rows_, b + 1);
         horizontal_pass(rgb, size_t(src_w_) * 3, tmp_row0_ + r0, r1 - r0, h_,

@@ -17,6 +17,7 @@ namespace mut3r {
 namespace {
 
 constexpr uint32_t kDefaultAlignment = 32;
+constexpr uintptr_t kMemoryAlignment = 4;  // open_memory: the widest element a tensor has (f32)
 constexpr size_t kMaxName = 63;  // ggml's GGML_MAX_NAME (64) includes the terminator
 constexpr size_t kMaxKey = 65535;
 constexpr int kMaxDims = 4;
@@ -374,7 +375,15 @@ Status GgufFile::open_memory(const void* data, size_t size, std::string* err) {
   }
   base_ = static_cast<const uint8_t*>(data);
   size_ = size;
-  const Status s = parse(err);
+  Status s = parse(err);
+  // The tensors are read in place as floats, halves and Q8_0 blocks, at offsets that are
+  // multiples of the file's alignment from the start: the start must be aligned for them.
+  if (s == Status::ok && reinterpret_cast<uintptr_t>(data) % kMemoryAlignment != 0) {
+    set_err(err, "GGUF buffer at an address that is not a multiple of " + std::to_string(kMemoryAlignment) +
+                     " bytes: its tensors would be read misaligned (place the blob at an aligned "
+                     "address; 64 bytes is best)");
+    s = Status::invalid_argument;
+  }
   if (s != Status::ok) {
     base_ = nullptr;
     size_ = 0;

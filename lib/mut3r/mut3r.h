@@ -42,7 +42,8 @@ class Model {
   Status load(const std::string& path, std::string* err = nullptr);
   // The same with a choice of how the weights come into memory (WeightStorage).
   Status load(const std::string& path, WeightStorage storage, std::string* err = nullptr);
-  // Uses a caller-owned GGUF blob in place (for weights embedded in the binary).
+  // Uses a caller-owned GGUF blob in place (for weights embedded in the binary). The blob's
+  // address must be a multiple of 4 (64 is best: as a mapped file); else invalid_argument.
   Status load_memory(const void* data, size_t size, std::string* err = nullptr);
 
   bool loaded() const;

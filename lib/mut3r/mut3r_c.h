@@ -148,7 +148,8 @@ int mut3r_model_load(const char* path, mut3r_model** out);
 #define MUT3R_WEIGHTS_MAP 0
 #define MUT3R_WEIGHTS_READ 1
 int mut3r_model_load_with(const char* path, int storage, mut3r_model** out);
-/* Uses a caller-owned GGUF blob in place: it must stay valid until mut3r_model_free. */
+/* Uses a caller-owned GGUF blob in place: it must stay valid until mut3r_model_free, and its
+   address must be a multiple of 4 (64 is best), else MUT3R_INVALID_ARGUMENT. */
 int mut3r_model_load_memory(const void* data, size_t size, mut3r_model** out);
 void mut3r_model_free(mut3r_model* model);
 /* Fills *info with the architecture numbers of a loaded model. */

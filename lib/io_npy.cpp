@@ -1,4 +1,5 @@
 // numpy .npy v1/v2/v3 reading and v1 writing, float32 only.
+#include <cstdint>
 #include <cstdio>
 #include <cstring>
 #include <memory>
@@ -89,8 +90,25 @@ Status npy_read(const std::string& path, NpyArray* out, std::string* err) {
     fail(err, path + ": " + why);
     return Status::format_error;
   }
-  int64_t n = 1;
-  for (auto d : out->shape) n *= d;
+  // The shape is the file's word: its product is checked against the bytes there are before
+  // anything is allocated (a few bytes must not claim terabytes).
+  const long data_pos = std::ftell(f.get());
+  long file_end = -1;
+  if (data_pos >= 0 && std::fseek(f.get(), 0, SEEK_END) == 0) file_end = std::ftell(f.get());
+  if (file_end < data_pos || std::fseek(f.get(), data_pos, SEEK_SET) != 0) {
+    fail(err, path + ": cannot read");
+    return Status::io_error;
+  }
+  const uint64_t have = uint64_t(file_end - data_pos) / sizeof(float);
+  uint64_t n = 1;
+  for (auto d : out->shape) {
+    if (d != 0 && n > have / uint64_t(d) + 1) n = have + 1;  // more than the file holds
+    else n *= uint64_t(d);
+  }
+  if (n > have) {
+    fail(err, path + ": truncated data (the shape needs more values than the file holds)");
+    return Status::format_error;
+  }
   out->data.resize(size_t(n));
   if (n && fread(out->data.data(), sizeof(float), size_t(n), f.get()) != size_t(n)) {
     fail(err, path + ": truncated data");

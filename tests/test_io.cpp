@@ -17,6 +17,7 @@
 #include <thread>
 #include <vector>
 
+#include "mut3r/image.h"
 #include "mut3r/io.h"
 #include "mut3r/mut3r_c.h"
 
@@ -190,6 +191,64 @@ TEST_CASE("npy errors") {
   err.clear();
   CHECK(mut3r::npy_write(out_dir() + "/no/such/dir/x.npy", &x, {1}, &err) == Status::io_error);
   CHECK(!err.empty());
+  // A header's shape larger than the file: refused before anything is allocated, also where
+  // the product of the dimensions overflows 64 bits (a few bytes must not claim terabytes).
+  const float four[4] = {1, 2, 3, 4};
+  REQUIRE(mut3r::npy_write(bad, four, {4}, &err) == Status::ok);
+  for (const char* shape : {"(5,)", "(2, 3)", "(1099511627776, 1099511627776, 16)", "(1000000000000,)"}) {
+    CAPTURE(shape);
+    std::string h = std::string("{'descr': '<f4', 'fortran_order': False, 'shape': ") + shape + ", }";
+    while ((10 + h.size() + 1) % 64 != 0) h += ' ';
+    h += '\n';
+    std::string file = std::string("\x93NUMPY\x01\x00", 8);
+    file += char(h.size() & 0xFF);
+    file += char(h.size() >> 8);
+    file += h;
+    file.append(reinterpret_cast<const char*>(four), sizeof four);  // 4 values
+    const std::string p = out_dir() + "/shape.npy";
+    {
+      std::ofstream f(p, std::ios::binary);
+      f << file;
+    }
+    err.clear();
+    CHECK(mut3r::npy_read(p, &a, &err) == Status::format_error);
+    CHECK_MESSAGE(err.find("truncated") != std::string::npos, err);
+  }
+  // The same file as written: read back.
+  REQUIRE(mut3r::npy_read(bad, &a, &err) == Status::ok);
+  CHECK(a.data == std::vector<float>(four, four + 4));
+}
+
+TEST_CASE("png with an empty IDAT chunk before the image data: decoded as without it") {
+  // Legal PNG; stb_image would copy its zero bytes to a buffer it has not allocated yet
+  // (undefined behaviour that the sanitizer builds report), so the loader leaves such chunks out.
+  const int w = 9, h = 5;
+  std::vector<uint8_t> px(size_t(w) * h * 3);
+  for (size_t i = 0; i < px.size(); i++) px[i] = uint8_t(i * 37 + 11);
+  const std::string p = out_dir() + "/empty_idat.png";
+  std::string err;
+  REQUIRE(mut3r::png_write_rgb8(p, px.data(), w, h, &err) == Status::ok);
+  auto file = read_bytes(p);
+  std::string s(file.begin(), file.end());
+  const size_t idat = s.find("IDAT");
+  REQUIRE(idat != std::string::npos);
+  const unsigned char empty[12] = {0, 0, 0, 0, 'I', 'D', 'A', 'T', 0x35, 0xAF, 0x06, 0x1E};
+  for (int copies = 1; copies <= 2; copies++) {
+    CAPTURE(copies);
+    std::vector<uint8_t> edited(file.begin(), file.begin() + long(idat - 4));
+    for (int c = 0; c < copies; c++) edited.insert(edited.end(), empty, empty + 12);
+    edited.insert(edited.end(), file.begin() + long(idat - 4), file.end());
+    const std::string q = out_dir() + "/empty_idat_edited.png";
+    {
+      std::ofstream f(q, std::ios::binary);
+      f.write(reinterpret_cast<const char*>(edited.data()), std::streamsize(edited.size()));
+    }
+    mut3r::ImageU8 img;
+    REQUIRE_MESSAGE(mut3r::load_image(q, &img, &err) == Status::ok, err);
+    CHECK(img.width == w);
+    CHECK(img.height == h);
+    CHECK(img.rgb == px);
+  }
 }
 
 TEST_CASE("png gray16: exact values, re-decoded by stb_image") {
@@ -863,6 +922,35 @@ TEST_CASE("C API: a golden model through the C interface") {
   rc = mut3r_model_load_memory(aligned.data(), blob.size() / 2, &m);
   CHECK(rc == MUT3R_FORMAT_ERROR);
   CHECK(m == nullptr);
+  // At an address that is not a multiple of 4 the tensors would be read misaligned: refused
+  // with a message (1, 2, 3 bytes past an aligned start), while 4 past one is fine.
+  std::vector<uint64_t> shifted((blob.size() + 16) / 8);
+  for (size_t shift : {1, 2, 3, 4}) {
+    CAPTURE(shift);
+    unsigned char* p = reinterpret_cast<unsigned char*>(shifted.data()) + shift;
+    memcpy(p, blob.data(), blob.size());
+    m = reinterpret_cast<mut3r_model*>(0x1);
+    rc = mut3r_model_load_memory(p, blob.size(), &m);
+    if (shift % 4 != 0) {
+      CHECK(rc == MUT3R_INVALID_ARGUMENT);
+      CHECK(m == nullptr);
+      CHECK(std::string(mut3r_last_error()).find("multiple of 4") != std::string::npos);
+    } else {  // and it runs there: tensors 4 but not 32 bytes aligned
+      REQUIRE_MESSAGE(rc == MUT3R_OK, mut3r_last_error());
+      mut3r_stream* st = nullptr;
+      REQUIRE_MESSAGE(mut3r_stream_create(m, &gopt, &st) == MUT3R_OK, mut3r_last_error());
+      mut3r::NpyArray in, ref_pts;
+      std::string err;
+      REQUIRE(mut3r::npy_read(g + "/inputs/img_000.npy", &in, &err) == Status::ok);
+      REQUIRE(mut3r::npy_read(g + "/mut3r/default/000_pts3d_in_self_view.npy", &ref_pts, &err) == Status::ok);
+      mut3r_frame fr;
+      REQUIRE_MESSAGE(mut3r_stream_step(st, in.data.data(), &fr) == MUT3R_OK, mut3r_last_error());
+      const size_t n = ref_pts.data.size();
+      CHECK(max_diff(fr.pts3d_in_self_view, ref_pts.data.data(), n) <= 2e-4f * max_abs(ref_pts.data.data(), n));
+      mut3r_stream_free(st);
+      mut3r_model_free(m);
+    }
+  }
 }
 
 // The header must be plain C. If a C compiler is on PATH, compile a file using it.

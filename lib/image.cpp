@@ -422,6 +422,36 @@ int png_orientation(const uint8_t* p, size_t n) {
   return orientation;
 }
 
+// stb_image allocates a PNG's compressed-data buffer at the first IDAT chunk with data: empty
+// IDAT chunks before it (legal PNG) have it copy zero bytes to a null pointer, which is
+// undefined behaviour. Those chunks carry nothing; *out is the file without them (false: there
+// are none, decode the file as it is).
+bool png_without_leading_empty_idat(const uint8_t* p, size_t n, std::vector<uint8_t>* out) {
+  std::vector<size_t> cut;  // starts of the 12-byte chunks to leave out
+  size_t pos = 8;
+  while (pos + 12 <= n) {
+    const size_t len = size_t(p[pos]) << 24 | size_t(p[pos + 1]) << 16 | size_t(p[pos + 2]) << 8 | p[pos + 3];
+    if (len > n - pos - 12) break;
+    const uint8_t* type = p + pos + 4;
+    if (std::memcmp(type, "IDAT", 4) == 0) {
+      if (len > 0) break;
+      cut.push_back(pos);
+    }
+    if (std::memcmp(type, "IEND", 4) == 0) break;
+    pos += 12 + len;
+  }
+  if (cut.empty()) return false;
+  out->clear();
+  out->reserve(n);
+  size_t from = 0;
+  for (size_t c : cut) {
+    out->insert(out->end(), p + from, p + c);
+    from = c + 12;
+  }
+  out->insert(out->end(), p + from, p + n);
+  return true;
+}
+
 // ImageOps.exif_transpose: 2 FLIP_LEFT_RIGHT, 3 ROTATE_180, 4 FLIP_TOP_BOTTOM, 5 TRANSPOSE,
 // 6 ROTATE_270 (90 degrees clockwise), 7 TRANSVERSE, 8 ROTATE_90 (90 degrees anticlockwise).
 void apply_orientation(int orientation, ImageU8* img) {
@@ -521,7 +551,6 @@ Status decode_named(const uint8_t* data, size_t size, const std::string& name, I
   if (size == 0) return fail(err, Status::format_error, name + ": empty file");
   if (size > size_t(INT_MAX))
     return fail(err, Status::format_error, name + ": file too large to decode");
-  const int len = int(size);
   int64_t hw = 0, hh = 0;
   if (header_dims(data, size, &hw, &hh)) {
     if (hw <= 0 || hh <= 0)
@@ -542,6 +571,12 @@ Status decode_named(const uint8_t* data, size_t size, const std::string& name, I
     orientation = js.orientation;
   } else if (is_png(data, size)) {
     orientation = png_orientation(data, size);
+  }
+  std::vector<uint8_t> png_copy;
+  int len = int(size);
+  if (is_png(data, size) && png_without_leading_empty_idat(data, size, &png_copy)) {
+    data = png_copy.data();
+    len = int(png_copy.size());
   }
   int w = 0, h = 0, comp = 0;
   if (!stbi_info_from_memory(data, len, &w, &h, &comp)) {

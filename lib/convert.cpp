@@ -8,6 +8,7 @@
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
+#include <cstdint>
 #include <cstdio>
 #include <cstring>
 #include <deque>
@@ -299,7 +300,9 @@ Status convert_checkpoint(const PthCheckpoint& ckpt, const std::string& out_path
     const void* data = ckpt.f32_bytes(t);  // stored f32 and contiguous: written in place
     size_t nbytes = size_t(t.numel()) * 4;
     if (!data || type != GgmlType::f32) {
-      const float* x = static_cast<const float*>(data);
+      // Encoded from the record in place only where it is aligned for floats (a record's
+      // start in the archive need not be): else read value by value into `values`.
+      const float* x = reinterpret_cast<uintptr_t>(data) % alignof(float) == 0 ? static_cast<const float*>(data) : nullptr;
       if (!x) {
         std::string e2;
         s = ckpt.to_f32(t, &values, &e2);

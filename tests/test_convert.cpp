@@ -1357,6 +1357,44 @@ TEST_CASE("config_to_gguf / config_from_gguf round trip") {
 // =============================================================================================
 // Conversion
 
+TEST_CASE("convert_checkpoint: storage records at addresses not aligned for floats") {
+  // A record's data need not start at a multiple of 4 in the archive (here each one a byte
+  // early: its local header's extra field one shorter, so its values are not the real ones).
+  // Converted to f16 and Q8_0 they are read value by value, not through a misaligned float
+  // pointer (which the sanitizer build reports, and strict-alignment CPUs fault on).
+  std::vector<uint8_t> b = read_bytes(golden("tiny-linear", "model.pth"));
+  REQUIRE(!b.empty());
+  int shifted = 0;
+  for (size_t i = 0; i + 30 <= b.size(); i++) {
+    if (!(b[i] == 'P' && b[i + 1] == 'K' && b[i + 2] == 3 && b[i + 3] == 4)) continue;
+    const size_t name_len = b[i + 26] | size_t(b[i + 27]) << 8, extra = b[i + 28] | size_t(b[i + 29]) << 8;
+    if (i + 30 + name_len > b.size() || extra == 0) continue;
+    const std::string name(b.begin() + long(i + 30), b.begin() + long(i + 30 + name_len));
+    if (name.find("/data/") == std::string::npos) continue;
+    b[i + 28] = uint8_t(extra - 1);
+    b[i + 29] = uint8_t((extra - 1) >> 8);
+    shifted++;
+  }
+  REQUIRE(shifted > 10);
+  PthCheckpoint ck;
+  std::string err, log;
+  REQUIRE_MESSAGE(open_bytes(b, &ck, &err) == Status::ok, err);
+  int misaligned = 0;
+  for (const PthTensor& t : ck.tensors)
+    if (const void* p = ck.f32_bytes(t)) misaligned += reinterpret_cast<uintptr_t>(p) % 4 != 0;
+  REQUIRE(misaligned > 10);
+  for (GgmlType type : {GgmlType::f16, GgmlType::q8_0}) {
+    CAPTURE(int(type));
+    ConvertOptions opt;
+    opt.type = type;
+    const std::string out = kOut + "/convert-misaligned-" + std::to_string(int(type)) + ".gguf";
+    REQUIRE_MESSAGE(convert_checkpoint(ck, out, opt, &err, &log) == Status::ok, err);
+    GgufFile g;
+    REQUIRE_MESSAGE(g.open(out, &err) == Status::ok, err);
+    CHECK(g.tensor("enc_blocks.1.attn.qkv.weight")->type == type);
+  }
+}
+
 TEST_CASE("convert_checkpoint: edited checkpoints are refused, nothing is written") {
   PthCheckpoint ck;
   std::string err, log;

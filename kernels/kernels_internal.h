@@ -102,7 +102,7 @@ struct Epi {
 // The vector attention's largest query block (traits ATT_BQ), which its scratch bound
 // (attention_scratch_floats) assumes; key blocks hold 128 keys at most.
 constexpr int kAttMaxQueryBlock = 16;
-constexpr int kAttMaxKeyBlock = 256;
+constexpr int kAttMaxKeyBlock = 128;
 // The probe's per-key probability sums are kept per chunk of consecutive (head, query block)
 // items, at least 32 chunks and 4 per thread, each chunk run whole by one thread; the chunks'
 // sums are added in chunk order: the same bits whichever thread runs which chunk.

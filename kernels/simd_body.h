@@ -701,16 +701,16 @@ struct Body {
 
   // ---- attention --------------------------------------------------------------------------
 
-  // A key block is KH parts of BH keys: the scores of a part fit the registers (BQ x BKV
+  // A key block is KH halves of BH keys: the scores of a half fit the registers (BQ x BKV
   // vectors); the softmax bookkeeping and the P V loop run once per block of BK keys.
-  static constexpr int BQ = Tr::ATT_BQ, BKV = Tr::ATT_BKV, BH = BKV * W, KH = 4, BK = KH * BH,
+  static constexpr int BQ = Tr::ATT_BQ, BKV = Tr::ATT_BKV, BH = BKV * W, KH = 2, BK = KH * BH,
                        DC = Tr::ATT_DC;
 
   // bf16 products (AttentionArgs::bf16). With the traits' bf16 dot product (Tr::BF16_DOT;
   // dot_bf16(acc, a, b) adds to each fp32 lane the two products of the bf16 pairs in that lane
   // of a and b) the operands are kept as bf16 pairs in 32-bit lanes (float arrays holding the
   // bits), which halves the steps of both products:
-  //   K, per part of a key block: kt[j][key] = (k[key][2j], k[key][2j + 1]), j < hd / 2
+  //   K, per half of a key block: kt[j][key] = (k[key][2j], k[key][2j + 1]), j < hd / 2
   //   V:                          vr[i][d] = (v[2i][d], v[2i + 1][d])
   //   q rows, exponentials:       bf16 in their order, a pair per 32 bits (broadcast whole).
   // Without it the same roundings (round_bf16) are applied to fp32 operands.
@@ -725,8 +725,8 @@ struct Body {
     return xsimd::select(x != x, x, xsimd::bitwise_cast<V>(r));
   }
 
-  // s[BQ][NV vectors] (row stride BK) = (q rows . kt part) * scale + bias (null: none), and
-  // each row's max in mx, from the registers: NV < BKV for a last part that holds fewer keys.
+  // s[BQ][NV vectors] (row stride BK) = (q rows . kt half) * scale + bias (null: none), and
+  // each row's max in mx, from the registers: NV < BKV for a last half that holds fewer keys.
   // PAIRS: q rows and kt hold bf16 pairs (hd / 2 steps of the bf16 dot), else floats.
   template <int NV, bool PAIRS>
   static void att_scores(const float* const* qr, int hd, const float* kt, V scale,
@@ -849,7 +849,7 @@ struct Body {
       return attention_generic(a);
     const int nkb = (nk + BK - 1) / BK, nkp = nkb * BK;
     const int nqb = (a.n_q + BQ - 1) / BQ;
-    const int khs = (PAIRS ? hd / 2 : hd) * BH;  // floats per part of a key block of K^T
+    const int khs = (PAIRS ? hd / 2 : hd) * BH;  // floats per half of a key block of K^T
     const bool probe = a.key_prob_sum != nullptr;
     const bool pair_mul = a.pair_g && a.pair_beta == 1.0f;
     const bool pair_log = a.pair_g && !pair_mul;
@@ -892,7 +892,7 @@ struct Body {
       int cur = -1;
       const V vscale(a.scale * kLog2e), veps(a.pair_eps), vbeta(a.pair_beta * kLog2e), one(1.0f);
       auto query_block = [&](int h, int qb) __attribute__((always_inline)) {
-        if (h != cur) {  // K^T of this head, parts of [hd][BH] (PAIRS: [hd / 2][BH]), keys
+        if (h != cur) {  // K^T of this head, halves of [hd][BH] (PAIRS: [hd / 2][BH]), keys
                          // past the last zero; with bf16, v too
           for (int hb = 0; hb < nkb * KH; hb++) {
             float* dst = kt + size_t(hb) * khs;
@@ -970,17 +970,17 @@ struct Body {
           const int key0 = kbk * BK;
           const int nkv = std::min(BK, nk - key0), nv = (nkv + W - 1) / W;  // keys, vectors
           const bool add_bias = a.key_bias || nkv != nv * W;
-          // Each row's max over this block, the parts' score calls unrolled.
+          // Each row's max over this block. The two halves' score calls are written out: as a
+          // loop over KH they measured a few percent slower at 197 keys (not unrolled).
+          static_assert(KH == 2, "two halves per key block, written out below");
           float bmax[BQ];
           const int nv0 = std::min(nv, BKV);
           att_scores_upto<PAIRS>(nv0, qr, hd, kt + size_t(kbk) * KH * khs, vscale,
                                  add_bias ? kbias + key0 : nullptr, s, bmax);
-#pragma GCC unroll 4
-          for (int hh = 1; hh < KH; hh++) {
-            if (nv <= hh * BKV) break;
+          if (nv > BKV) {
             float bmax1[BQ];
-            att_scores_upto<PAIRS>(std::min(BKV, nv - hh * BKV), qr, hd, kt + (size_t(kbk) * KH + hh) * khs, vscale,
-                                   add_bias ? kbias + key0 + hh * BH : nullptr, s + hh * BH, bmax1);
+            att_scores_upto<PAIRS>(nv - BKV, qr, hd, kt + (size_t(kbk) * KH + 1) * khs, vscale,
+                                   add_bias ? kbias + key0 + BH : nullptr, s + BH, bmax1);
             for (int i = 0; i < BQ; i++) bmax[i] = std::max(bmax[i], bmax1[i]);
           }
           for (int i = 0; i < BQ; i++) {

@@ -826,8 +826,8 @@ TEST_CASE("attention: head dims 8..128, N and N + 1 tokens, cross, every gating 
                           {33, 33, 2, 64}, {4, 9, 1, 128}, {64, 64, 2, 16}, {65, 65, 2, 48},
                           {20, 97, 1, 64}, {97, 97, 1, 128}, {1, 70, 3, 64}, {13, 1, 2, 32},
                           {9, 96, 2, 64},  {6, 120, 1, 16},   // last key block: 2 whole vectors, 3.5
-                          {200, 200, 1, 64},   // several key blocks (but on AVX-512), the last one short
-                          {20, 600, 1, 64}};   // key blocks of 256 (AVX-512), the last one short
+                          {200, 200, 1, 64},   // several key blocks, the last one short
+                          {20, 600, 1, 64}};   // more key blocks
   for_each_isa([&] {
     for (Shape sh : shapes) {
       for (int opt = 0; opt < 7; opt++) {
@@ -923,17 +923,17 @@ TEST_CASE("attention with RoPE (q_pos / k_pos): the bits of rope2d on q and k th
 
 TEST_CASE("attention: keys masked by a -inf key bias get probability exactly 0, every variant") {
   // Their values never reach the output, however large, and the probe gives them 0: the
-  // exponential of -inf is 0, not a tiny number (400 keys: a partial last key block; the
-  // first 256 keys masked, at least one whole key block on every variant, so that a row's
+  // exponential of -inf is 0, not a tiny number (230 keys: a partial last key block; the
+  // first 128 keys masked, at least one whole key block on every variant, so that a row's
   // running max is still -inf when its first keys come; then whole masked vectors and
   // scattered keys).
-  static_assert(k::kAttMaxKeyBlock <= 256, "the masked front covers a whole key block");
+  static_assert(k::kAttMaxKeyBlock <= 128, "the masked front covers a whole key block");
   for_each_isa([&] {
-    const int nq = 37, nk = 400, heads = 2, hd = 64, C = heads * hd;
+    const int nq = 37, nk = 230, heads = 2, hd = 64, C = heads * hd;
     const auto q = randn(size_t(nq) * C, 61), kv = randn(size_t(nk) * 2 * C, 62);
     std::vector<float> bias(size_t(nk), 0.0f);
     for (int kk = 0; kk < nk; kk++)
-      if (kk < 256 || kk % 3 == 1 || (kk >= 288 && kk < 304) || kk == nk - 1) bias[size_t(kk)] = -INFINITY;
+      if (kk < 128 || kk % 3 == 1 || (kk >= 160 && kk < 176) || kk == nk - 1) bias[size_t(kk)] = -INFINITY;
     std::vector<float> out[2], psum[2];
     for (int big = 0; big < 2; big++) {
       std::vector<float> v = kv;  // [nk][2C]: k then v

@@ -284,40 +284,6 @@ void bench_attention(const char* only) {
     if (a.gating != kNone) std::printf("   %.3fx ungated (%.2f ms, interleaved)", t / t_plain, t_plain * 1e3);
     std::printf("\n");
   }
-  // RoPE of q and k: a rope2d pass over the qkv rows then the attention, against the rotation
-  // applied by the attention as it reads q and k (AttentionArgs::q_pos / k_pos), interleaved.
-  std::printf("\nRoPE + attention (self, bf16 products)   rope2d, then attention ms   in the attention ms   ratio\n");
-  const A rope_shapes[] = {{197, 197, 12, 64, kNone, "224 dec self"},
-                           {768, 768, 16, 48, kNone, "224 state self"},
-                           {769, 769, 12, 64, kNone, "512 dec self"}};
-  for (const A& a : rope_shapes) {
-    const int C = a.heads * a.hd, n = a.nq;
-    auto qkv = randn(size_t(n) * 3 * C, 4);
-    std::vector<int32_t> pos(size_t(2 * n));
-    for (int i = 0; i < n; i++) { pos[size_t(2 * i)] = i / 32; pos[size_t(2 * i + 1)] = i % 32; }
-    std::vector<float> o(size_t(n) * C);
-    std::vector<float> scratch(k::attention_scratch_floats(n, n, a.heads, a.hd, k::max_threads()));
-    k::AttentionArgs args;
-    args.n_q = args.n_k = n; args.n_heads = a.heads; args.head_dim = a.hd;
-    args.q = qkv.data(); args.k = qkv.data() + C; args.v = qkv.data() + 2 * C;
-    args.ldq = args.ldk = args.ldv = 3 * C;
-    args.out = o.data(); args.ldo = C;
-    args.scale = 1.0f / std::sqrt(float(a.hd));
-    args.scratch = scratch.data();
-    args.bf16 = true;
-    k::AttentionArgs fused = args;
-    fused.q_pos = fused.k_pos = pos.data();
-    double t_pass = 0, t_fused = 0;
-    best_seconds_interleaved(
-        [&] {  // q and k in one rope2d call, as the model did: k's heads follow q's
-          k::rope2d(qkv.data(), n, 3 * C, 2 * a.heads, a.hd, pos.data(), 100.0f, 1.0f, false);
-          k::attention(args);
-        },
-        [&] { k::attention(fused); }, &t_pass, &t_fused);
-    char name[80];
-    std::snprintf(name, sizeof name, "%3d x %3d, %2d x %3d %s", n, n, a.heads, a.hd, a.what);
-    std::printf("%-40s %14.3f %22.3f %9.3fx\n", name, t_pass * 1e3, t_fused * 1e3, t_fused / t_pass);
-  }
 }
 
 void bench_conv(const char* only) {

@@ -18,10 +18,8 @@ namespace kernels {
 size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int n_threads) {
   (void)n_q; (void)n_heads;
   const size_t T = size_t(std::max(n_threads, 1));
-  // Reference: per thread one score row; per probe chunk one row of per-key sums; RoPE's
-  // angles, and per thread one head's rotated keys, a rotated query row and an angle buffer.
-  const size_t generic = (T + size_t(att_probe_chunks(int(T)))) * size_t(n_k) + kAttRopeTableFloats +
-                         T * att_generic_rope_floats(n_k, head_dim);
+  // Reference: per thread one score row; per probe chunk one row of per-key sums.
+  const size_t generic = (T + size_t(att_probe_chunks(int(T)))) * size_t(n_k);
   // Vector variants (blocks of at most kAttMaxQueryBlock queries x kAttMaxKeyBlock keys),
   // per thread: K^T of one head, the score block, the output block, the block's logits for
   // the probe, padded key bias, gate and per-key sums, the block maxima (key blocks of at
@@ -30,8 +28,7 @@ size_t attention_scratch_floats(int n_q, int n_k, int n_heads, int head_dim, int
   const size_t BQ = kAttMaxQueryBlock, BK = kAttMaxKeyBlock;
   const size_t nkp = size_t(n_k) + BK, hd = size_t(head_dim);
   const size_t simd = T * (2 * nkp * hd + BQ * BK + 2 * BQ * hd + BQ * nkp + 3 * nkp + BQ * (nkp / 4) + 10 * 16) +
-                      size_t(att_probe_chunks(int(T))) * nkp + 16 +  // the probe's chunk sums
-                      kAttRopeTableFloats;
+                      size_t(att_probe_chunks(int(T))) * nkp + 16;  // the probe's chunk sums
   return std::max(generic, simd);
 }
 
@@ -46,10 +43,6 @@ void attention_generic(const AttentionArgs& a) {
   float* chunk_sums = a.scratch + size_t(T) * nk;
   // beta == 1: the pairwise gate is a factor on the exponentials (no log per element).
   const bool pair_mul = a.pair_g && a.pair_beta == 1.0f;
-  AttRope rope;
-  float* rope_mem = chunk_sums + size_t(att_probe_chunks(T)) * nk;
-  att_rope_init(a, rope_mem, &rope);
-  const bool rope_q = rope.Q && a.q_pos, rope_k = rope.Q && a.k_pos;
 
 #pragma omp parallel num_threads(threads_for(double(a.n_q) * nk * hd * a.n_heads * 2))
   {
@@ -59,11 +52,6 @@ void attention_generic(const AttentionArgs& a) {
     const int tid = 0;
 #endif
     float* s = rows + size_t(tid) * nk;
-    // This thread's rotated keys of head kr_head, query row and angle buffer.
-    float* kr = rope_mem + kAttRopeTableFloats + size_t(tid) * att_generic_rope_floats(nk, hd);
-    float* qrow = kr + size_t(nk) * hd;
-    float* abuf = reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(qrow + hd) + 63) & ~uintptr_t(63));
-    int kr_head = -1;
 #pragma omp for schedule(static)
     for (int64_t c = 0; c < n_chunks; c++) {
       float* ps = chunk_sums + size_t(c) * nk;
@@ -71,21 +59,9 @@ void attention_generic(const AttentionArgs& a) {
       for (int64_t r = n_rows * c / n_chunks; r < n_rows * (c + 1) / n_chunks; r++) {
         const int h = int(r / a.n_q), qi = int(r % a.n_q);
         const float* qv = a.q + qi * a.ldq + h * hd;
-        if (rope_q) {
-          std::memcpy(qrow, qv, sizeof(float) * size_t(hd));
-          att_rope_head_generic(qrow, rope, a.q_pos + 2 * qi, abuf);
-          qv = qrow;
-        }
-        if (rope_k && h != kr_head) {
-          for (int k = 0; k < nk; k++) {
-            std::memcpy(kr + size_t(k) * hd, a.k + k * a.ldk + h * hd, sizeof(float) * size_t(hd));
-            att_rope_head_generic(kr + size_t(k) * hd, rope, a.k_pos + 2 * k, abuf);
-          }
-          kr_head = h;
-        }
         float mx = -INFINITY;
         for (int k = 0; k < nk; k++) {
-          const float* kv = rope_k ? kr + size_t(k) * hd : a.k + k * a.ldk + h * hd;
+          const float* kv = a.k + k * a.ldk + h * hd;
           float dot = 0.0f;
           if (a.bf16)
             for (int d = 0; d < hd; d++) dot += bf16_round(qv[d]) * bf16_round(kv[d]);

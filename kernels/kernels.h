@@ -101,15 +101,6 @@ struct AttentionArgs {
   float* key_prob_sum = nullptr;
   bool bf16 = false;
 
-  // RoPE2D of q (positions q_pos) and of k (k_pos), applied as the kernel reads them, neither
-  // written: the same results as rope2d(q, n_q, ldq, n_heads, head_dim, q_pos, rope_base,
-  // rope_f0, rope_fp16) and rope2d on k with k_pos before the call, bit for bit, without
-  // that pass over memory. Positions as rope2d's ([rows][2], y then x); null: not rotated.
-  const int32_t* q_pos = nullptr;
-  const int32_t* k_pos = nullptr;
-  float rope_base = 100.0f, rope_f0 = 1.0f;
-  bool rope_fp16 = false;
-
   // Caller-provided scratch of attention_scratch_floats(...) floats.
   float* scratch = nullptr;
 };

@@ -108,67 +108,6 @@ constexpr int kAttMaxKeyBlock = 128;
 // sums are added in chunk order: the same bits whichever thread runs which chunk.
 MUT3R_ALWAYS_INLINE int att_probe_chunks(int n_threads) { return std::max(32, 4 * n_threads); }
 
-// RoPE2D inside attention() (AttentionArgs::q_pos / k_pos), rope2d's arithmetic: Q =
-// head_dim / 4, theta_j = f0 * (1 / base^(j / Q)), the pairs (u[j], u[j + Q]) of each half of a
-// head rotated by the cos / sin of p * theta_j (half 0: y, half 1: x), products and sums
-// unfused, rounded to fp16 before and after with rope_fp16. The cos / sin come from a table of
-// kAttRopeStride floats per position, built once per call over the positions of q and k when
-// they span at most kAttRopePositions (patch-grid coordinates), else are computed per row.
-constexpr int kAttRopePositions = 128, kAttRopeStride = 64;
-constexpr int kAttRopeMaxHeadDim = 256;  // the vector kernels' (a row on the stack); else the reference
-constexpr size_t kAttRopeTableFloats = 2 * size_t(kAttRopePositions) * kAttRopeStride + 16;
-struct AttRope {
-  int Q = 0;  // 0: no rotation (neither q_pos nor k_pos)
-  bool fp16 = false;
-  int32_t p_lo = 0;
-  const float* cos = nullptr;  // [p - p_lo][kAttRopeStride], 64-byte aligned rows; null: per row
-  const float* sin = nullptr;
-  float theta[64] = {};
-};
-// attention_generic's floats per thread for RoPE: one head's rotated keys, a query row, an
-// angle buffer (att_rope_angles) and its alignment.
-inline size_t att_generic_rope_floats(int n_k, int head_dim) {
-  return size_t(n_k + 1) * size_t(head_dim) + 2 * kAttRopeStride + 16;
-}
-// r for a's positions, its table (if any) in mem: kAttRopeTableFloats floats, any alignment.
-void att_rope_init(const AttentionArgs& a, float* mem, AttRope* r);
-// The cos / sin of position p (Q values each, 64-byte aligned): the table's row, or computed
-// into buf (2 * kAttRopeStride floats, 64-byte aligned).
-inline void att_rope_angles(const AttRope& r, int32_t p, float* buf, const float** c, const float** s) {
-  if (r.cos) {
-    *c = r.cos + size_t(p - r.p_lo) * kAttRopeStride;
-    *s = r.sin + size_t(p - r.p_lo) * kAttRopeStride;
-    return;
-  }
-  for (int j = 0; j < r.Q; j++) {
-    const float ang = float(p) * r.theta[j];
-    buf[j] = std::cos(ang);
-    buf[kAttRopeStride + j] = std::sin(ang);
-  }
-  *c = buf;
-  *s = buf + kAttRopeStride;
-}
-// One pair (a, b) rotated by (c, s): rope2d's scalar rule (also the vector kernels' tail).
-MUT3R_ALWAYS_INLINE void rope_pair(float* a, float* b, float c, float s, bool fp16) {
-  float x = *a, y = *b;
-  if (fp16) { x = fp16_round(x); y = fp16_round(y); }
-  const float xc = x * c, ys = y * s, yc = y * c, xs = x * s;
-  float nx = xc - ys, ny = yc + xs;
-  if (fp16) { nx = fp16_round(nx); ny = fp16_round(ny); }
-  *a = nx;
-  *b = ny;
-}
-// A head's values u rotated in place, positions pos2[0] (y) and pos2[1] (x); buf as for
-// att_rope_angles. Scalar: attention_generic's.
-inline void att_rope_head_generic(float* u, const AttRope& r, const int32_t* pos2, float* buf) {
-  for (int half = 0; half < 2; half++) {
-    const float *c, *s;
-    att_rope_angles(r, pos2[half], buf, &c, &s);
-    float* h = u + half * 2 * r.Q;
-    for (int j = 0; j < r.Q; j++) rope_pair(h + j, h + j + r.Q, c[j], s[j], r.fp16);
-  }
-}
-
 // Threads for a parallel region doing about `work` multiply-adds: tiny ops stay on one thread
 // (waking a team costs more than they do).
 MUT3R_ALWAYS_INLINE int threads_for(double work) { return work < 32768.0 ? 1 : max_threads(); }

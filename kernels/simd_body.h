@@ -805,19 +805,6 @@ struct Body {
     att_pv<NC, PAIRS>(p, ldp, n, vb, ldv, o, ldo, alpha);
   }
 
-  // RoPE inside the attention (AttentionArgs::q_pos / k_pos): a head's hd values from src
-  // rotated into dst (may be src), rope2d's arithmetic in rope2d's vectors.
-  static void att_rope_head(const float* src, float* dst, int hd, const AttRope& r, const int32_t* pos2,
-                            float* abuf) {
-    if (dst != src)
-      for (int d = 0; d < hd; d += W) V::load_unaligned(src + d).store_unaligned(dst + d);
-    for (int half = 0; half < 2; half++) {
-      const float *c, *s;
-      att_rope_angles(r, pos2[half], abuf, &c, &s);
-      rope_half(dst + half * 2 * r.Q, r.Q, c, s, r.fp16);
-    }
-  }
-
   // A head's key and value rows are read once per thread, a page or more apart (rows of the
   // q, k, v projections' output): the hardware prefetchers do not follow them, so the bf16
   // preparation, which reads them a row at a time, fetches kAttPrefetchRows rows ahead.
@@ -843,9 +830,8 @@ struct Body {
     constexpr bool PAIRS = BF && NATIVE_BF16;   // bf16 pairs into the bf16 dot product
     constexpr bool ROUND = BF && !NATIVE_BF16;  // fp32 operands rounded to bf16
     const int hd = a.head_dim, nk = a.n_k;
-    const bool rope_q = a.q_pos && hd / 4 > 0, rope_k = a.k_pos && hd / 4 > 0;
     if (hd % W != 0 || a.n_q <= 0 || nk <= 0 || BQ > kAttMaxQueryBlock || BK > kAttMaxKeyBlock ||
-        a.n_heads <= 0 || ((rope_q || rope_k) && (hd > kAttRopeMaxHeadDim || hd % 4 != 0)))
+        a.n_heads <= 0)
       return attention_generic(a);
     const int nkb = (nk + BK - 1) / BK, nkp = nkb * BK;
     const int nqb = (a.n_q + BQ - 1) / BQ;
@@ -863,8 +849,6 @@ struct Body {
     // The probe's sums per chunk of items (att_probe_chunks), after the threads' areas.
     const int64_t n_chunks = std::min<int64_t>(n_items, att_probe_chunks(T));
     float* chunk_sums = align16(a.scratch + size_t(T) * per);
-    AttRope rope;  // its table after the chunk sums
-    att_rope_init(a, chunk_sums + size_t(att_probe_chunks(T)) * nkp, &rope);
     StealRanges ranges;  // of items, or of chunks with the probe
 #pragma omp parallel num_threads(used)
     {
@@ -881,8 +865,6 @@ struct Body {
       float* qbuf = align16(vr + size_t(nkp) * hd);  // bf16: the query block's rows
       float* ps = nullptr;                // the probe: the current chunk's per-key sums
       alignas(64) float pp[PAIRS ? BQ * BK / 2 : 1];  // PAIRS: the exponentials as bf16 pairs
-      // RoPE: a rotated row (PAIRS: before its conversion) and the angle buffer.
-      alignas(64) float rrow[kAttRopeMaxHeadDim], abuf[2 * kAttRopeStride];
       // Scores in base 2: the scale, the key bias and the log gate's beta times log2 e.
       constexpr float kLog2e = 1.44269504088896341f;
       for (int kk = 0; kk < nkp; kk++) {
@@ -902,18 +884,10 @@ struct Body {
               for (int r = 0; r < nkey; r++) {
                 if (r + kAttPrefetchRows < nkey)
                   prefetch_bytes(reinterpret_cast<uintptr_t>(ks + int64_t(r + kAttPrefetchRows) * a.ldk), hd * int(sizeof(float)));
-                const float* kr = ks + int64_t(r) * a.ldk;
-                if (rope_k) {
-                  att_rope_head(kr, rrow, hd, rope, a.k_pos + 2 * int64_t(key0 + r), abuf);
-                  kr = rrow;
-                }
-                for (int d = 0; d < hd; d += W) Tr::store_bf16(V::load_unaligned(kr + d), vr + r * (hd / 2) + d / 2);
+                for (int d = 0; d < hd; d += W)
+                  Tr::store_bf16(V::load_unaligned(ks + int64_t(r) * a.ldk + d), vr + r * (hd / 2) + d / 2);
               }
               if (nkey > 0) transpose(vr, nkey, hd / 2, hd / 2, dst, BH);
-            } else if (nkey > 0 && rope_k) {  // the rotated rows in vr (free until v is rounded)
-              for (int r = 0; r < nkey; r++)
-                att_rope_head(ks + int64_t(r) * a.ldk, vr + size_t(r) * hd, hd, rope, a.k_pos + 2 * int64_t(key0 + r), abuf);
-              transpose(vr, nkey, hd, hd, dst, BH);
             } else if (nkey > 0) {
               transpose(ks, nkey, hd, a.ldk, dst, BH);
             }
@@ -950,11 +924,6 @@ struct Body {
         for (int i = 0; i < BQ; i++) {
           const int qi = q0 + std::min(i, nq - 1);
           qr[i] = a.q + int64_t(qi) * a.ldq + h * hd;
-          if (rope_q) {  // rotated into rrow (PAIRS, converted next) or the query block's rows
-            float* dst = PAIRS ? rrow : qbuf + i * hd;
-            att_rope_head(qr[i], dst, hd, rope, a.q_pos + 2 * int64_t(qi), abuf);
-            qr[i] = dst;
-          }
           if constexpr (PAIRS) {
             for (int d = 0; d < hd; d += W) Tr::store_bf16(V::load_unaligned(qr[i] + d), qbuf + i * (hd / 2) + d / 2);
             qr[i] = qbuf + i * (hd / 2);
@@ -1178,14 +1147,15 @@ struct Body {
       na.store_unaligned(u + j);
       nb.store_unaligned(u + j + Q);
     }
-    for (; j < Q; j++) rope_pair(u + j, u + j + Q, c[j], s[j], fp16_round_io);
-  }
-  // One half of a head (Q pairs) in the vectors rope2d picks for Q.
-  static void rope_half(float* u, int Q, const float* c, const float* s, bool fp16_round_io) {
-    if constexpr (HasV4<Tr>::value) {
-      if (Q % W != 0) return rope_pairs<typename Tr::V4>(u, Q, c, s, fp16_round_io);
+    for (; j < Q; j++) {
+      float a = u[j], b = u[j + Q];
+      if (fp16_round_io) { a = fp16_round(a); b = fp16_round(b); }
+      const float ac = a * c[j], bs = b * s[j], bc = b * c[j], as = a * s[j];
+      float na = ac - bs, nb = bc + as;
+      if (fp16_round_io) { na = fp16_round(na); nb = fp16_round(nb); }
+      u[j] = na;
+      u[j + Q] = nb;
     }
-    rope_pairs<V>(u, Q, c, s, fp16_round_io);
   }
 
   // ---- layernorm, GELU, SiLU --------------------------------------------------------------

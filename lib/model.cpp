@@ -99,10 +99,9 @@ bool attention_bf16(const Ctx& c, std::initializer_list<const LinearW*> qkv) {
   return true;
 }
 
-// r: RoPE of q and k applied by the kernel as it reads them (no pass over q and k).
 void attention(Ctx& c, int n_q, int n_k, int heads, int hd, const float* q, int64_t ldq,
                const float* kk, int64_t ldk, const float* v, int64_t ldv, float* out, int64_t ldo,
-               const AttnGate& g, bool bf16, const Rope& r) {
+               const AttnGate& g, bool bf16) {
   float* scratch = c.alloc(k::attention_scratch_floats(n_q, n_k, heads, hd, k::max_threads()));
   if (c.plan()) return;
   k::AttentionArgs a;
@@ -115,11 +114,6 @@ void attention(Ctx& c, int n_q, int n_k, int heads, int hd, const float* q, int6
   a.row_scale = g.row_scale;
   a.key_prob_sum = g.key_prob_sum;
   a.bf16 = bf16;
-  a.q_pos = r.q_pos;
-  a.k_pos = r.k_pos;
-  a.rope_base = c.cfg.rope_base;
-  a.rope_f0 = c.cfg.rope_f0;
-  a.rope_fp16 = r.fp16;
   a.scratch = scratch;
   k::attention(a);
 }
@@ -152,16 +146,11 @@ void self_attention_forward(Ctx& c, float* x, const Normed& xn, int n, const Att
   float* qkv = c.alloc(size_t(n) * 3 * C);
   float* o = c.alloc(size_t(n) * C);
   linear(c, xn, n, W.qkv, qkv, 3 * C);
-  Rope r;
-  r.q_pos = r.k_pos = pos;
-  r.fp16 = fp16;
-  if (tag) {  // reported rotated: q and k in one pass (k's heads follow q's in each row)
-    rope(c, qkv, n, 3 * C, 2 * heads, hd, pos, fp16);
-    c.report(tag, 0, qkv, size_t(n) * 3 * C);
-    r = Rope();
-  }
+  // q and k in one pass: k's heads follow q's in each row, at the same positions.
+  rope(c, qkv, n, 3 * C, 2 * heads, hd, pos, fp16);
+  if (tag) c.report(tag, 0, qkv, size_t(n) * 3 * C);
   attention(c, n, n, heads, hd, qkv, 3 * C, qkv + C, 3 * C, qkv + 2 * C, 3 * C, o, C, g,
-            attention_bf16(c, {&W.qkv}), r);
+            attention_bf16(c, {&W.qkv}));
   linear(c, o, n, C, W.proj, x, C, k::Epilogue::residual);
 }
 
@@ -189,15 +178,11 @@ void cross_attention_forward(Ctx& c, float* x, const Normed& xn, int nx, const N
   linear(c, xn, nx, W.q, q, C);
   linear(c, yn, ny, W.k, kk, C);
   linear(c, yn, ny, W.v, v, C);
-  Rope rk = r;  // rotated by the attention, unless reported rotated
-  if (tag_q || tag_k) {
-    rope(c, q, nx, C, heads, hd, r.q_pos, r.fp16);
-    rope(c, kk, ny, C, heads, hd, r.k_pos, r.fp16);
-    if (tag_q) c.report(tag_q, 0, q, size_t(nx) * C);
-    if (tag_k) c.report(tag_k, 0, kk, size_t(ny) * C);
-    rk = Rope();
-  }
-  attention(c, nx, ny, heads, hd, q, C, kk, C, v, C, o, C, g, attention_bf16(c, {&W.q, &W.k, &W.v}), rk);
+  rope(c, q, nx, C, heads, hd, r.q_pos, false);
+  rope(c, kk, ny, C, heads, hd, r.k_pos, false);
+  if (tag_q) c.report(tag_q, 0, q, size_t(nx) * C);
+  if (tag_k) c.report(tag_k, 0, kk, size_t(ny) * C);
+  attention(c, nx, ny, heads, hd, q, C, kk, C, v, C, o, C, g, attention_bf16(c, {&W.q, &W.k, &W.v}));
   linear(c, o, nx, C, W.proj, x, C, k::Epilogue::residual);
 }
 

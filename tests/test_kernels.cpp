@@ -871,56 +871,6 @@ TEST_CASE("attention: head dims 8..128, N and N + 1 tokens, cross, every gating 
   });
 }
 
-TEST_CASE("attention with RoPE (q_pos / k_pos): the bits of rope2d on q and k then attention, every variant") {
-  // The rotation happens as the kernel reads q and k (neither is written); the result must be
-  // exactly that of rope2d on copies of q and k followed by the plain attention: head dims
-  // 8..128 (Q = 2..32, 12 for 48), self and cross, positions spanning a few values (the angle
-  // table) or more than 128 (angles per row), fp16 rounding, q or k alone, f32 and bf16
-  // products, with a key bias, row scaling and the probe.
-  struct Shape { int nq, nk, heads, hd; };
-  const Shape shapes[] = {{33, 33, 2, 64}, {17, 40, 3, 48}, {9, 130, 1, 16}, {20, 7, 2, 128}, {5, 5, 1, 8}};
-  for_each_isa([&] {
-    for (Shape sh : shapes)
-      for (int wide = 0; wide < 2; wide++)
-        for (int which = 0; which < 3; which++)  // 0: q and k, 1: q only, 2: k only
-          for (int fp16 = 0; fp16 < 2; fp16++)
-            for (int bf16 = 0; bf16 < 2; bf16++) {
-              CAPTURE(sh.nq); CAPTURE(sh.nk); CAPTURE(sh.hd); CAPTURE(wide); CAPTURE(which); CAPTURE(fp16); CAPTURE(bf16);
-              const int C = sh.heads * sh.hd;
-              const AttnInputs in = attn_inputs(sh.nq, sh.nk, sh.heads, sh.hd, 61u + sh.hd, 9);
-              std::vector<int32_t> qpos(size_t(2 * sh.nq)), kpos(size_t(2 * sh.nk));
-              for (int i = 0; i < 2 * sh.nq; i++) qpos[size_t(i)] = wide && i == 3 ? -150 : (i * 7) % 13 - 2;
-              for (int i = 0; i < 2 * sh.nk; i++) kpos[size_t(i)] = wide && i == 1 ? 140 : (i * 5) % 11;
-              k::AttentionArgs a = in.args;
-              a.key_bias = in.bias.data();
-              a.row_scale = in.rs.data();
-              a.bf16 = bf16 != 0;
-              a.rope_base = 100.0f;
-              a.rope_f0 = 1.0f;
-              a.rope_fp16 = fp16 != 0;
-              // Reference: q and k rotated in a copy of the buffer by rope2d, then no rotation.
-              std::vector<float> qkv = in.qkv;
-              if (which != 2) k::rope2d(qkv.data(), sh.nq, 3 * C, sh.heads, sh.hd, qpos.data(), 100.0f, 1.0f, fp16 != 0);
-              if (which != 1) k::rope2d(qkv.data() + C, sh.nk, 3 * C, sh.heads, sh.hd, kpos.data(), 100.0f, 1.0f, fp16 != 0);
-              std::vector<float> scratch(k::attention_scratch_floats(sh.nq, sh.nk, sh.heads, sh.hd, k::max_threads()));
-              std::vector<float> o_ref(size_t(sh.nq) * C), o(size_t(sh.nq) * C), p_ref(size_t(sh.nk), 0.0f),
-                  p(size_t(sh.nk), 0.0f);
-              k::AttentionArgs r = a;
-              r.q = qkv.data(); r.k = qkv.data() + C; r.v = qkv.data() + 2 * C;
-              r.out = o_ref.data(); r.ldo = C; r.key_prob_sum = p_ref.data(); r.scratch = scratch.data();
-              k::attention(r);
-              if (which != 2) a.q_pos = qpos.data();
-              if (which != 1) a.k_pos = kpos.data();
-              a.out = o.data(); a.ldo = C; a.key_prob_sum = p.data(); a.scratch = scratch.data();
-              const std::vector<float> before = in.qkv;
-              k::attention(a);
-              CHECK(std::memcmp(o.data(), o_ref.data(), o.size() * 4) == 0);
-              CHECK(std::memcmp(p.data(), p_ref.data(), p.size() * 4) == 0);
-              CHECK(std::memcmp(in.qkv.data(), before.data(), before.size() * 4) == 0);  // q, k not written
-            }
-  });
-}
-
 TEST_CASE("attention: keys masked by a -inf key bias get probability exactly 0, every variant") {
   // Their values never reach the output, however large, and the probe gives them 0: the
   // exponential of -inf is 0, not a tiny number (230 keys: a partial last key block; the

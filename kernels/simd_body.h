@@ -99,8 +99,11 @@ struct Body {
 
   // GELU(v) = v/2 (1 + erf(v / sqrt 2)) with erf from Abramowitz & Stegun 7.1.26
   // (|error| <= 1.5e-7, about one float ulp of 1 + erf): 1 - t P(t) exp(-z^2), t = 1/(1 + p z).
-  // A third of xsimd::erf's cost, which matters in the fused GELU epilogue of the MLPs.
-  static V gelu_v(V v) {
+  // A third of xsimd::erf's cost, which matters in the fused GELU epilogue of the MLPs. Forced
+  // inline, with exp2_nonpos, into the GEMM micro-kernels' epilogues: left to the inliner, a
+  // change elsewhere in the variant's source once made it a call there, and the int8 GEMM's
+  // micro-kernel around it slower (the 224 q8_0 decoder by about 5%).
+  __attribute__((always_inline)) static inline V gelu_v(V v) {
     const V half(0.5f), one(1.0f), r2(0.70710678118654752440f);
     const V z = xsimd::abs(v) * r2;
     const V t = one / vfma(V(0.3275911f), z, one);
@@ -119,7 +122,7 @@ struct Body {
   // -z^2 log2 e. Cephes' exp2f polynomial (degree 6 on [-1/2, 1/2], within 2 ulp) times 2^n,
   // without the overflow and NaN handling xsimd::exp carries; 0 below -125. Half the
   // operations of a Cody-Waite exp(x).
-  static V exp2_nonpos(V x) {
+  __attribute__((always_inline)) static inline V exp2_nonpos(V x) {
     const V n = xsimd::nearbyint(x);
     const V f = x - n;  // in [-1/2, 1/2]
     V p = vfma(V(1.535336188319500e-4f), f, V(1.339887440266574e-3f));

@@ -70,9 +70,31 @@ check_isa_objects() {
   return "$bad"
 }
 
+# The int8 GEMM's micro-kernels (Q8Gemm::ukernel_upto, the tile loop's body) must call
+# nothing: a call there (an epilogue helper the inliner left out of line) makes the compiler
+# keep the whole tile around it differently, and it once cost the 224 q8_0 decoder 5%.
+check_q8_microkernels() {
+  local dir="$1/kernels/CMakeFiles/mut3r_kernels.dir" objdump="${2:-objdump}" o calls bad=0
+  command -v "$objdump" >/dev/null || { echo "cross-test: $objdump not found, skipping the micro-kernel check"; return 0; }
+  for o in "$dir"/isa_*.cpp.o "$dir"/q8_*.cpp.o; do
+    [ -e "$o" ] || continue
+    calls=$("$objdump" -d -C --no-show-raw-insn "$o" |
+            awk '/^[0-9a-f]+ <.*>:$/ { fn = $0; q8 = (fn ~ /Q8Gemm<.*::ukernel/); next }
+                 q8 && /\t(call|bl)[ \t]/ { print substr(fn, 1, 160) }' | sort -u)
+    if [ -n "$calls" ]; then
+      echo "cross-test: $o: int8 micro-kernels with calls in them:" >&2
+      echo "$calls" | head -10 >&2
+      bad=1
+    fi
+  done
+  [ "$bad" = 0 ] && echo "int8 micro-kernels: no calls"
+  return "$bad"
+}
+
 if want native; then
   stamp "x86-64: variant objects"
   check_isa_objects "$NATIVE_BUILD"
+  check_q8_microkernels "$NATIVE_BUILD"
   stamp "x86-64: variants"
   variants "$NATIVE_BUILD/tests/test_kernels"
   isas=$("$NATIVE_BUILD/tests/test_kernels" -tc='kernel variants*' | sed -n 's/^kernels: variants supported here: //p')

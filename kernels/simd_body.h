@@ -26,6 +26,13 @@
 #include <limits>
 #include <type_traits>
 
+// gelu_v / exp2_nonpos: forced inline on x86 (see gelu_v), left to the inliner elsewhere.
+#if defined(__x86_64__) || defined(__i386__)
+#define MUT3R_EPILOGUE_INLINE __attribute__((always_inline))
+#else
+#define MUT3R_EPILOGUE_INLINE
+#endif
+
 #include "kernels.h"
 #include "kernels_internal.h"
 
@@ -99,11 +106,13 @@ struct Body {
 
   // GELU(v) = v/2 (1 + erf(v / sqrt 2)) with erf from Abramowitz & Stegun 7.1.26
   // (|error| <= 1.5e-7, about one float ulp of 1 + erf): 1 - t P(t) exp(-z^2), t = 1/(1 + p z).
-  // A third of xsimd::erf's cost, which matters in the fused GELU epilogue of the MLPs. Forced
-  // inline, with exp2_nonpos, into the GEMM micro-kernels' epilogues: left to the inliner, a
-  // change elsewhere in the variant's source once made it a call there, and the int8 GEMM's
-  // micro-kernel around it slower (the 224 q8_0 decoder by about 5%).
-  __attribute__((always_inline)) static inline V gelu_v(V v) {
+  // A third of xsimd::erf's cost, which matters in the fused GELU epilogue of the MLPs. On x86
+  // forced inline, with exp2_nonpos, into the GEMM micro-kernels' epilogues: left to the
+  // inliner, a change elsewhere in the variant's source once made it a call there, and the
+  // int8 GEMM's micro-kernel around it slower (the 224 q8_0 decoder by about 5%). Not on ARM,
+  // where GCC then leaves xsimd's NEON operators out of line, as weak symbols the variants
+  // would share (tools/cross-test.sh refuses those).
+  MUT3R_EPILOGUE_INLINE static inline V gelu_v(V v) {
     const V half(0.5f), one(1.0f), r2(0.70710678118654752440f);
     const V z = xsimd::abs(v) * r2;
     const V t = one / vfma(V(0.3275911f), z, one);
@@ -122,7 +131,7 @@ struct Body {
   // -z^2 log2 e. Cephes' exp2f polynomial (degree 6 on [-1/2, 1/2], within 2 ulp) times 2^n,
   // without the overflow and NaN handling xsimd::exp carries; 0 below -125. Half the
   // operations of a Cody-Waite exp(x).
-  __attribute__((always_inline)) static inline V exp2_nonpos(V x) {
+  MUT3R_EPILOGUE_INLINE static inline V exp2_nonpos(V x) {
     const V n = xsimd::nearbyint(x);
     const V f = x - n;  // in [-1/2, 1/2]
     V p = vfma(V(1.535336188319500e-4f), f, V(1.339887440266574e-3f));

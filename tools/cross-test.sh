@@ -48,47 +48,51 @@ CONVERT="$NATIVE_BUILD/apps/mut3r_convert"
 # Prints the variant lines of test_kernels (variant in use, variants supported, CPU features).
 variants() { "$@" -tc='kernel variants*' | grep '^kernels:' ; }
 
-# Code compiled for one ISA must not be shared with the others through the linker: every
-# variant object may define no weak (mergeable) symbol of its own (all of its code has
-# internal linkage), else the baseline could end up calling an AVX-512 copy of an inline.
-check_isa_objects() {
-  local dir="$1/kernels/CMakeFiles/mut3r_kernels.dir" nm="${2:-nm}" o bad=0 weak
-  command -v "$nm" >/dev/null || { echo "cross-test: $nm not found, skipping the symbol check"; return 0; }
+# Runs `probe OBJECT` over the variant objects (isa_*, q8_*, attention_*_*); a non-empty output
+# names what is wrong in that object (message: $2). Returns 1 if any object had some.
+check_variant_objects() {
+  local dir="$1/kernels/CMakeFiles/mut3r_kernels.dir" what="$2" probe="$3" o found bad=0
   for o in "$dir"/isa_*.cpp.o "$dir"/q8_*.cpp.o "$dir"/attention_*_*.cpp.o; do
     [ -e "$o" ] || continue
-    # Allowed: the exception personality reference, and xsimd's NEON wrappers of the
-    # vreinterpret/vget intrinsics (no instruction of their own, identical in every variant).
-    weak=$("$nm" -C --defined-only "$o" | awk '$2 ~ /^[WVu]$/' |
-           grep -v -e 'DW.ref.__gxx_personality_v0' -e 'xsimd::kernel::wrap::' || true)
-    if [ -n "$weak" ]; then
-      echo "cross-test: $o defines weak symbols (must have internal linkage):" >&2
-      echo "$weak" | head -20 >&2
+    found=$("$probe" "$o")
+    if [ -n "$found" ]; then
+      echo "cross-test: $o: $what:" >&2
+      echo "$found" | head -20 >&2
       bad=1
     fi
   done
-  [ "$bad" = 0 ] && echo "variant objects: no shared weak symbols"
   return "$bad"
+}
+
+# Code compiled for one ISA must not be shared with the others through the linker: every
+# variant object may define no weak (mergeable) symbol of its own (all of its code has
+# internal linkage), else the baseline could end up calling an AVX-512 copy of an inline.
+# Allowed: the exception personality reference, and xsimd's NEON wrappers of the
+# vreinterpret/vget intrinsics (no instruction of their own, identical in every variant).
+weak_symbols() {
+  "$NM" -C --defined-only "$1" | awk '$2 ~ /^[WVu]$/' |
+    grep -v -e 'DW.ref.__gxx_personality_v0' -e 'xsimd::kernel::wrap::' || true
+}
+check_isa_objects() {
+  NM="${2:-nm}"
+  command -v "$NM" >/dev/null || { echo "cross-test: $NM not found, skipping the symbol check"; return 0; }
+  check_variant_objects "$1" "defines weak symbols (must have internal linkage)" weak_symbols &&
+    echo "variant objects: no shared weak symbols"
 }
 
 # The int8 GEMM's micro-kernels (Q8Gemm::ukernel_upto, the tile loop's body) must call
 # nothing: a call there (an epilogue helper the inliner left out of line) makes the compiler
 # keep the whole tile around it differently, and it once cost the 224 q8_0 decoder 5%.
+q8_microkernel_calls() {
+  "$OBJDUMP" -d -C --no-show-raw-insn "$1" |
+    awk '/^[0-9a-f]+ <.*>:$/ { fn = $0; q8 = (fn ~ /Q8Gemm<.*::ukernel/); next }
+         q8 && /\t(call|bl)[ \t]/ { print substr(fn, 1, 160) }' | sort -u
+}
 check_q8_microkernels() {
-  local dir="$1/kernels/CMakeFiles/mut3r_kernels.dir" objdump="${2:-objdump}" o calls bad=0
-  command -v "$objdump" >/dev/null || { echo "cross-test: $objdump not found, skipping the micro-kernel check"; return 0; }
-  for o in "$dir"/isa_*.cpp.o "$dir"/q8_*.cpp.o; do
-    [ -e "$o" ] || continue
-    calls=$("$objdump" -d -C --no-show-raw-insn "$o" |
-            awk '/^[0-9a-f]+ <.*>:$/ { fn = $0; q8 = (fn ~ /Q8Gemm<.*::ukernel/); next }
-                 q8 && /\t(call|bl)[ \t]/ { print substr(fn, 1, 160) }' | sort -u)
-    if [ -n "$calls" ]; then
-      echo "cross-test: $o: int8 micro-kernels with calls in them:" >&2
-      echo "$calls" | head -10 >&2
-      bad=1
-    fi
-  done
-  [ "$bad" = 0 ] && echo "int8 micro-kernels: no calls"
-  return "$bad"
+  OBJDUMP="${2:-objdump}"
+  command -v "$OBJDUMP" >/dev/null || { echo "cross-test: $OBJDUMP not found, skipping the micro-kernel check"; return 0; }
+  check_variant_objects "$1" "int8 micro-kernels with calls in them" q8_microkernel_calls &&
+    echo "int8 micro-kernels: no calls"
 }
 
 if want native; then

@@ -408,17 +408,26 @@ JpegScan jpeg_scan(const uint8_t* p, size_t n, size_t start) {
 }
 
 // Orientation from a PNG eXIf chunk (the last one, as PIL keeps the last).
-int png_orientation(const uint8_t* p, size_t n) {
-  int orientation = 1;
+// f(pos, type, len) for each whole chunk of the PNG p[0, n) (pos: the chunk's start, its data
+// at pos + 8), up to IEND or a chunk cut short; f returns false to stop.
+template <class F>
+void for_each_png_chunk(const uint8_t* p, size_t n, F&& f) {
   size_t pos = 8;
   while (pos + 12 <= n) {
-    size_t len = size_t(p[pos]) << 24 | size_t(p[pos + 1]) << 16 | size_t(p[pos + 2]) << 8 | p[pos + 3];
+    const size_t len = size_t(p[pos]) << 24 | size_t(p[pos + 1]) << 16 | size_t(p[pos + 2]) << 8 | p[pos + 3];
     if (len > n - pos - 12) break;
     const uint8_t* type = p + pos + 4;
-    if (std::memcmp(type, "eXIf", 4) == 0) orientation = tiff_orientation(p + pos + 8, len);
-    if (std::memcmp(type, "IEND", 4) == 0) break;
+    if (!f(pos, type, len) || std::memcmp(type, "IEND", 4) == 0) break;
     pos += 12 + len;
   }
+}
+
+int png_orientation(const uint8_t* p, size_t n) {
+  int orientation = 1;
+  for_each_png_chunk(p, n, [&](size_t pos, const uint8_t* type, size_t len) {
+    if (std::memcmp(type, "eXIf", 4) == 0) orientation = tiff_orientation(p + pos + 8, len);
+    return true;
+  });
   return orientation;
 }
 
@@ -428,18 +437,12 @@ int png_orientation(const uint8_t* p, size_t n) {
 // are none, decode the file as it is).
 bool png_without_leading_empty_idat(const uint8_t* p, size_t n, std::vector<uint8_t>* out) {
   std::vector<size_t> cut;  // starts of the 12-byte chunks to leave out
-  size_t pos = 8;
-  while (pos + 12 <= n) {
-    const size_t len = size_t(p[pos]) << 24 | size_t(p[pos + 1]) << 16 | size_t(p[pos + 2]) << 8 | p[pos + 3];
-    if (len > n - pos - 12) break;
-    const uint8_t* type = p + pos + 4;
-    if (std::memcmp(type, "IDAT", 4) == 0) {
-      if (len > 0) break;
-      cut.push_back(pos);
-    }
-    if (std::memcmp(type, "IEND", 4) == 0) break;
-    pos += 12 + len;
-  }
+  for_each_png_chunk(p, n, [&](size_t pos, const uint8_t* type, size_t len) {
+    if (std::memcmp(type, "IDAT", 4) != 0) return true;
+    if (len > 0) return false;  // the image data starts: stb allocates here
+    cut.push_back(pos);
+    return true;
+  });
   if (cut.empty()) return false;
   out->clear();
   out->reserve(n);

@@ -1,6 +1,6 @@
 # Kernels: GFLOP/s at CUT3R's shapes against the measured peak, and against OpenBLAS's
 # cblas_sgemm when it is installed (libopenblas-dev; optional, the bench builds without it).
-add_executable(bench_kernels bench_kernels.cpp)
+add_executable(bench_kernels bench_kernels.cpp frame_macs.cpp)
 # mut3r_pth: the converter's encoding of the convolution weights (tap-major Q8_0).
 target_link_libraries(bench_kernels PRIVATE mut3r_kernels mut3r_pth)
 mut3r_warnings(bench_kernels)

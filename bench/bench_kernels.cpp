@@ -17,6 +17,7 @@
 #include <vector>
 
 #include "convert.h"
+#include "frame_macs.h"
 #include "kernels.h"
 #include "kernels_internal.h"
 
@@ -93,15 +94,16 @@ std::vector<std::vector<unsigned char>> cold_copies(const void* data, size_t byt
 
 struct Lin { int M, K, N; const char* what; };
 
-// The matmuls of the two CUT3R models: 224 (196 patch tokens, 197 with the pose token) and
-// 512x384 (768 patch tokens, 769), encoder width 1024, decoder width 768.
+// Matmuls of the two CUT3R models: 224 (196 patch tokens, 197 with the pose token) and
+// 512x384 (768 patch tokens, 769), encoder width 1024, decoder width 768; the pose retriever's
+// memory (256 slots of 1536) and its one-token read.
 const Lin kLinear[] = {
     {196, 1024, 3072, "224 enc qkv"},  {196, 1024, 4096, "224 enc fc1"},
     {196, 4096, 1024, "224 enc fc2"},  {197, 768, 2304, "224 dec qkv"},
     {197, 3072, 768, "224 dec fc2"},   {768, 1024, 3072, "512 enc qkv"},
     {768, 1024, 4096, "512 enc fc1"},  {768, 4096, 1024, "512 enc fc2"},
     {769, 768, 2304, "512 dec qkv"},   {769, 768, 768, "512 dec proj"},
-    {769, 3072, 768, "512 dec fc2"},   {256, 768, 768, "memory slots"},
+    {769, 3072, 768, "512 dec fc2"},   {256, 1536, 4608, "memory qkv"},
     {1, 1536, 6144, "pose token"},
 };
 
@@ -222,24 +224,46 @@ void bench_mini(const char* only) {
 void bench_attention(const char* only) {
   if (!want(only, "attention")) return;
   const char* bf16_path = k::attention_bf16_path();
-  std::printf("\nattention (n_q x n_k, heads x d)            ms  GFLOP/s  %%peak  bf16 ms  x f32   (4 n_q n_k d per "
+  std::printf("\nattention (n_q x n_k, heads x d)                    ms  GFLOP/s  %%peak  bf16 ms  x f32   (4 n_q n_k d per "
               "head; bf16 products: %s)\n", bf16_path ? bf16_path : "fp32 operands rounded, no bf16 dot product");
   enum Gating { kNone, kGates, kGatesProbe };
-  struct A { int nq, nk, heads, hd; Gating gating; const char* what; };
-  const A shapes[] = {
-      {197, 197, 12, 64, kNone, "224 dec self"},
-      {197, 197, 16, 64, kNone, "224 enc self"},
-      {768, 197, 12, 64, kNone, "224 state x image"},
-      {197, 768, 12, 64, kNone, "224 image x state"},
-      {768, 768, 12, 64, kNone, "224 state self"},
-      {769, 769, 12, 64, kNone, "512 dec self"},
-      {769, 769, 12, 64, kGates, "512 dec self, 3 gates"},
-      {769, 769, 12, 64, kGatesProbe, "512 dec self, 3 gates+probe"},
-      {768, 768, 16, 64, kNone, "512 enc self"},
-      {768, 768, 16, 48, kNone, "16 x 48 heads"},
-      {768, 769, 12, 64, kNone, "512 cross"},
-      {256, 769, 12, 128, kNone, "memory, d 128"},
+  // Every attention shape of the released models' frames (bench/frame_macs.h: the models'
+  // configurations, not a list written here), each once (the state stream's self-attention is
+  // the same call in both), without those over a single query or key (the engine computes a
+  // single key's output without q and k; one query is negligible); after the 512 model's image
+  // self-attention the same call with MUT3R's gates. calls[m]: per frame of model m.
+  struct A {
+    int nq, nk, heads, hd;
+    Gating gating;
+    std::string what;
+    int calls[2];
   };
+  std::vector<A> shapes;
+  const struct { const char* name; mut3r::HeadType head; int H, W; } models[2] = {
+      {"224", mut3r::HeadType::linear, 224, 224}, {"512", mut3r::HeadType::dpt, 384, 512}};
+  for (int m = 0; m < 2; m++) {
+    const mut3r::ModelConfig cfg = mut3r::released_model_config(models[m].head);
+    for (const bench::AttentionCall& c : bench::attention_calls(cfg, models[m].H, models[m].W)) {
+      if (c.n_q == 1 || c.n_k == 1) continue;
+      A* same = nullptr;
+      for (A& a : shapes)
+        if (a.gating == kNone && a.nq == c.n_q && a.nk == c.n_k && a.heads == c.heads && a.hd == c.head_dim)
+          same = &a;
+      if (same) {
+        same->calls[m] += c.calls;
+        if (m == 1 && same->calls[0] > 0 && same->what.rfind("224 ", 0) == 0) same->what.insert(3, "+512");
+        continue;
+      }
+      A a{c.n_q, c.n_k, c.heads, c.head_dim, kNone, std::string(models[m].name) + " " + c.what, {0, 0}};
+      a.calls[m] = c.calls;
+      shapes.push_back(a);
+      if (m == 1 && std::string(c.what) == "image self") {
+        shapes.push_back({c.n_q, c.n_k, c.heads, c.head_dim, kGates, a.what + ", 3 gates", {0, 0}});
+        shapes.push_back({c.n_q, c.n_k, c.heads, c.head_dim, kGatesProbe, a.what + ", 3 gates+probe", {0, 0}});
+      }
+    }
+  }
+  double frame_ms[2][2] = {};  // [model][f32, bf16]: the ungated calls of a frame
   for (const A& a : shapes) {
     const int C = a.heads * a.hd, n = std::max(a.nq, a.nk);
     const auto qkv = randn(size_t(n) * 3 * C, 4);
@@ -275,15 +299,22 @@ void bench_attention(const char* only) {
     }
     const double gf = 4.0 * a.nq * a.nk * a.hd * a.heads / t * 1e-9;
     char name[80];
-    std::snprintf(name, sizeof name, "%3d x %3d, %2d x %3d %s", a.nq, a.nk, a.heads, a.hd, a.what);
+    std::snprintf(name, sizeof name, "%3d x %3d, %2d x %3d %s", a.nq, a.nk, a.heads, a.hd, a.what.c_str());
     k::AttentionArgs bf = args;  // AttentionArgs::bf16, the same call otherwise
     bf.bf16 = true;
     const double t_bf = best_seconds([&] { k::attention(bf); });
-    std::printf("%-40s %8.2f %8.1f %5.0f%% %8.2f %5.2fx", name, t * 1e3, gf, 100.0 * gf / g_peak_f32,
+    std::printf("%-48s %8.2f %8.1f %5.0f%% %8.2f %5.2fx", name, t * 1e3, gf, 100.0 * gf / g_peak_f32,
                 t_bf * 1e3, t / t_bf);
     if (a.gating != kNone) std::printf("   %.3fx ungated (%.2f ms, interleaved)", t / t_plain, t_plain * 1e3);
     std::printf("\n");
+    for (int m = 0; m < 2; m++) {
+      frame_ms[m][0] += a.calls[m] * t * 1e3;
+      frame_ms[m][1] += a.calls[m] * t_bf * 1e3;
+    }
   }
+  std::printf("attention of a frame (the calls above times their count; single-query and single-key ones "
+              "left out), ungated: 224 %.1f ms f32 / %.1f ms bf16, 512x384 %.1f / %.1f ms\n",
+              frame_ms[0][0], frame_ms[0][1], frame_ms[1][0], frame_ms[1][1]);
 }
 
 void bench_conv(const char* only) {

@@ -9,11 +9,16 @@ using u64 = uint64_t;
 
 namespace {
 
-// One DecoderBlock: x [nx, C] self-attends and cross-attends to y [ny, C]; MLP ratio r.
-// Linear: qkv 3 + proj 1 + projq 1 + proj 1 + fc1 r + fc2 r per x row (C^2 each), projk and
-// projv per y row; attention 2 nx^2 C (self) + 2 nx ny C (cross).
-u64 dec_block(u64 nx, u64 ny, u64 C, u64 r) {
-  return (6 + 2 * r) * nx * C * C + 2 * ny * C * C + 2 * nx * nx * C + 2 * nx * ny * C;
+// One DecoderBlock's linear layers: x [nx, C] self-attends and cross-attends to y [ny, C]; MLP
+// ratio r. qkv 3 + proj 1 + projq 1 + proj 1 + fc1 r + fc2 r per x row (C^2 each), projk and
+// projv per y row. Its two attention calls are in attention_calls().
+u64 dec_block_linear(u64 nx, u64 ny, u64 C, u64 r) { return (6 + 2 * r) * nx * C * C + 2 * ny * C * C; }
+
+u64 attention_macs(const std::vector<AttentionCall>& calls, Stage s) {
+  u64 m = 0;
+  for (const AttentionCall& a : calls)
+    if (a.stage == s) m += u64(a.calls) * a.macs();
+  return m;
 }
 
 u64 ceil_half(u64 n) { return (n + 1) / 2; }
@@ -48,26 +53,55 @@ uint64_t dpt_adapter_macs(const ModelConfig& c, int H, int W, int out_ch) {
   return m;
 }
 
+std::vector<AttentionCall> attention_calls(const ModelConfig& c, int H, int W, bool first_frame) {
+  const int N = (H / c.patch_size) * (W / c.patch_size), N1 = N + 1, S = c.state_size,
+            M = c.mem_size;
+  const int enc_hd = c.enc_dim / c.enc_heads, img_hd = c.dec_dim / c.dec_heads,
+            st_hd = c.dec_dim / c.state_heads, mem_hd = c.mem_dim / c.mem_heads,
+            ft_hd = c.dec_dim / c.final_transform_heads;
+  std::vector<AttentionCall> v = {
+      {Stage::encoder, N, N, c.enc_heads, enc_hd, c.enc_depth, "enc self"}};
+  if (!first_frame) {  // the retriever's read: the pose token [1, E] against the memory
+    v.push_back({Stage::retriever, 1, 1, c.mem_heads, mem_hd, c.mem_depth, "pose token self"});
+    v.push_back({Stage::retriever, 1, M, c.mem_heads, mem_hd, c.mem_depth, "pose token x memory"});
+  }
+  // The decoder: image stream [pose; N patches] and state stream in lock-step.
+  v.push_back({Stage::image_stream, N1, N1, c.dec_heads, img_hd, c.dec_depth, "image self"});
+  v.push_back({Stage::image_stream, N1, S, c.dec_heads, img_hd, c.dec_depth, "image x state"});
+  v.push_back({Stage::state_stream, S, S, c.state_heads, st_hd, c.dec_depth, "state self"});
+  v.push_back({Stage::state_stream, S, N1, c.state_heads, st_hd, c.dec_depth, "state x image"});
+  // The retriever's write: the memory [M, E] against the new token.
+  v.push_back({Stage::retriever, M, M, c.mem_heads, mem_hd, c.mem_depth, "memory self"});
+  v.push_back({Stage::retriever, M, 1, c.mem_heads, mem_hd, c.mem_depth, "memory x pose token"});
+  v.push_back({Stage::final_transform, N, N, c.final_transform_heads, ft_hd,
+               c.final_transform_blocks, "final_transform self"});
+  return v;
+}
+
 FrameMacs frame_mac_breakdown(const ModelConfig& c, int H, int W, bool two_pass,
                               bool first_frame) {
   FrameMacs m;
   const u64 p = u64(c.patch_size), N = (u64(H) / p) * (u64(W) / p), N1 = N + 1;
   const u64 Ce = u64(c.enc_dim), Cd = u64(c.dec_dim), S = u64(c.state_size);
   const u64 E = u64(c.mem_dim), M = u64(c.mem_size), r = u64(c.mlp_ratio);
+  const std::vector<AttentionCall> att = attention_calls(c, H, W, first_frame);
   m.patch_embed = N * Ce * 3 * p * p;
-  m.encoder = u64(c.enc_depth) * ((4 + 2 * r) * N * Ce * Ce + 2 * N * N * Ce);
+  m.encoder = u64(c.enc_depth) * (4 + 2 * r) * N * Ce * Ce + attention_macs(att, Stage::encoder);
   m.decoder_embed = N * Ce * Cd;
-  m.image_stream = u64(c.dec_depth) * dec_block(N1, S, Cd, r);
-  m.state_stream = u64(c.dec_depth) * dec_block(S, N1, Cd, r);
+  m.image_stream = u64(c.dec_depth) * dec_block_linear(N1, S, Cd, r) +
+                   attention_macs(att, Stage::image_stream);
+  m.state_stream = u64(c.dec_depth) * dec_block_linear(S, N1, Cd, r) +
+                   attention_macs(att, Stage::state_stream);
   // Retriever blocks use MLP ratio 4. Write: memory [M, E] against one key; read: one query
   // against the memory. proj_q runs for each.
-  const u64 write = u64(c.mem_depth) * dec_block(M, 1, E, 4);
-  const u64 read = u64(c.mem_depth) * dec_block(1, M, E, 4);
-  m.retriever = write + Ce * Cd + (first_frame ? 0 : read + Ce * Cd);
+  const u64 write = u64(c.mem_depth) * dec_block_linear(M, 1, E, 4);
+  const u64 read = u64(c.mem_depth) * dec_block_linear(1, M, E, 4);
+  m.retriever = write + Ce * Cd + (first_frame ? 0 : read + Ce * Cd) +
+                attention_macs(att, Stage::retriever);
   // ConditionModulationBlocks: attention + MLP (12 C^2 per row), two ModLN projections
   // (C -> 2C each, on the single pose token).
-  m.final_transform =
-      u64(c.final_transform_blocks) * ((4 + 2 * r) * N * Cd * Cd + 4 * Cd * Cd + 2 * N * N * Cd);
+  m.final_transform = u64(c.final_transform_blocks) * ((4 + 2 * r) * N * Cd * Cd + 4 * Cd * Cd) +
+                      attention_macs(att, Stage::final_transform);
   const u64 pose = Cd * u64(c.pose_mlp_hidden) + u64(c.pose_mlp_hidden) * 7;
   if (c.head_type == HeadType::linear) {
     const u64 hid = u64(c.linear_hidden), pp = p * p;

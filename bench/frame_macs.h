@@ -9,6 +9,7 @@
 #pragma once
 
 #include <cstdint>
+#include <vector>
 
 #include "mut3r/model_config.h"
 
@@ -39,6 +40,22 @@ inline uint64_t frame_macs(const mut3r::ModelConfig& cfg, int H, int W, bool two
                            bool first_frame = false) {
   return frame_mac_breakdown(cfg, H, W, two_pass, first_frame).total();
 }
+
+// The attention calls of one frame (t >= 1, ungated), one entry per distinct call site, in the
+// order the frame runs them: n_q queries against n_k keys, heads x head_dim (their product is
+// the width C), `calls` times a frame. The retriever's single-key attentions are listed too
+// (the engine computes them without q and k); the counts above take their MACs from here.
+enum class Stage { encoder, image_stream, state_stream, retriever, final_transform };
+struct AttentionCall {
+  Stage stage;
+  int n_q, n_k, heads, head_dim, calls;
+  const char* what;  // "enc self", "image x state", ...: queries' tokens, then keys' if other
+  uint64_t macs() const {  // per call: q k^T plus p v
+    return 2 * uint64_t(n_q) * uint64_t(n_k) * uint64_t(heads) * uint64_t(head_dim);
+  }
+};
+std::vector<AttentionCall> attention_calls(const mut3r::ModelConfig& cfg, int H, int W,
+                                           bool first_frame = false);
 
 // One DPT adapter (act_postprocess .. head.4) with out_ch output channels.
 uint64_t dpt_adapter_macs(const mut3r::ModelConfig& cfg, int H, int W, int out_ch);

@@ -61,3 +61,7 @@ set_tests_properties(test_outputs PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
 mut3r_test(test_bad_input test_bad_input.cpp)
 set_tests_properties(test_bad_input PROPERTIES FIXTURES_REQUIRED golden_gguf)
+
+# The benchmarks' analytic model of a frame (bench/frame_macs.*).
+mut3r_test(test_frame_macs test_frame_macs.cpp ${PROJECT_SOURCE_DIR}/bench/frame_macs.cpp)
+target_include_directories(test_frame_macs PRIVATE ${PROJECT_SOURCE_DIR}/bench)

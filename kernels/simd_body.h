@@ -821,6 +821,8 @@ struct Body {
   // q, k, v projections' output): the hardware prefetchers do not follow them, so the bf16
   // preparation, which reads them a row at a time, fetches kAttPrefetchRows rows ahead.
   static constexpr int kAttPrefetchRows = 8;
+  static constexpr int64_t kAttCopyVFloats = 16384;  // 64 KB of v per head: see copy_v
+  static constexpr int64_t kAttAliasFloats = 1024;   // 4 KiB: see copy_v
 
   static size_t att_thread_floats(int n_k, int hd) {
     const size_t nkp = size_t((n_k + BK - 1) / BK) * BK;
@@ -851,6 +853,14 @@ struct Body {
     const bool probe = a.key_prob_sum != nullptr;
     const bool pair_mul = a.pair_g && a.pair_beta == 1.0f;
     const bool pair_log = a.pair_g && !pair_mul;
+    // f32 products: a head's v rows read where they are (rows of the projections' output, a
+    // page or more apart) while they fit L1; more, and the P V loop missed (769 x 769 x 12 x 64:
+    // 5% slower), so they are copied contiguous per thread with K^T (at 197 x 64 the copy
+    // cost more than it saved). So too when the rows are a multiple of 4 KiB apart (the
+    // encoder's 3 x 1024 floats): they then share L1 sets, and on AVX2 the 196-token encoder
+    // attention ran 22% slower read in place. The bf16 paths always pack v.
+    const bool copy_v = !PAIRS && !ROUND &&
+                        (int64_t(nk) * hd > kAttCopyVFloats || a.ldv % kAttAliasFloats == 0);
     const int T = max_threads();
     const size_t per = att_thread_floats(nk, hd);
     auto align16 = [](float* p) {
@@ -916,10 +926,12 @@ struct Body {
               const float* v1 = 2 * i + 1 < nk ? v0 + a.ldv : nullptr;
               for (int d = 0; d < hd; d += W) Tr::interleave_bf16(v0 + d, v1 ? v1 + d : nullptr, vr + size_t(i) * hd + d);
             }
-          } else if constexpr (ROUND) {
+          } else if (ROUND || copy_v) {  // v rows contiguous (ROUND: rounded)
             for (int r = 0; r < nk; r++)
-              for (int d = 0; d < hd; d += W)
-                round_bf16(V::load_unaligned(a.v + int64_t(r) * a.ldv + h * hd + d)).store_aligned(vr + size_t(r) * hd + d);
+              for (int d = 0; d < hd; d += W) {
+                const V x = V::load_unaligned(a.v + int64_t(r) * a.ldv + h * hd + d);
+                (ROUND ? round_bf16(x) : x).store_aligned(vr + size_t(r) * hd + d);
+              }
           }
           cur = h;
         }
@@ -1008,7 +1020,7 @@ struct Body {
             if constexpr (PAIRS)
               att_pv_upto<DC, true>(nc, pp, BK / 2, (nkv + 1) / 2, vr + size_t(key0 / 2) * hd + d0,
                                     hd, o + d0, hd, al);
-            else if constexpr (ROUND)
+            else if (ROUND || copy_v)
               att_pv_upto<DC, false>(nc, s, BK, nkv, vr + size_t(key0) * hd + d0, hd, o + d0, hd, al);
             else
               att_pv_upto<DC, false>(nc, s, BK, nkv, a.v + int64_t(key0) * a.ldv + h * hd + d0,

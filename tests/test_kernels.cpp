@@ -827,7 +827,9 @@ TEST_CASE("attention: head dims 8..128, N and N + 1 tokens, cross, every gating 
                           {20, 97, 1, 64}, {97, 97, 1, 128}, {1, 70, 3, 64}, {13, 1, 2, 32},
                           {9, 96, 2, 64},  {6, 120, 1, 16},   // last key block: 2 whole vectors, 3.5
                           {200, 200, 1, 64},   // several key blocks, the last one short
-                          {20, 600, 1, 64}};   // more key blocks
+                          {20, 600, 1, 64},    // more key blocks
+                          {12, 300, 2, 64},    // f32: v copied contiguous (n_k x d > 16K)
+                          {10, 40, 16, 64}};   // f32: v copied (rows 12 KB apart, 4K-aliased)
   for_each_isa([&] {
     for (Shape sh : shapes) {
       for (int opt = 0; opt < 7; opt++) {

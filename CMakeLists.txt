@@ -12,6 +12,13 @@ endif()
 option(MUT3R_OPENMP "Use OpenMP threads in the kernels" ON)
 option(MUT3R_BUILD_TESTS "Build the doctest suite" ON)
 option(MUT3R_BUILD_BENCH "Build the benchmarks" ON)
+# AddressSanitizer + UndefinedBehaviorSanitizer on everything built here (tools/test.sh runs
+# the input-handling tests so): any report aborts the process, so a test fails on it.
+option(MUT3R_SANITIZE "Build with -fsanitize=address,undefined (tests of bad input)" OFF)
+if(MUT3R_SANITIZE)
+  add_compile_options(-fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer)
+  add_link_options(-fsanitize=address,undefined)
+endif()
 
 # Debian ships stb and doctest as headers under /usr/include/<name>/.
 find_path(STB_INCLUDE_DIR stb_image.h PATH_SUFFIXES stb REQUIRED)

@@ -26,6 +26,9 @@ set_tests_properties(convert_golden_models PROPERTIES FIXTURES_SETUP golden_gguf
 
 mut3r_test(test_kernels test_kernels.cpp)
 mut3r_test(test_preprocess test_preprocess.cpp)
+if(MUT3R_SANITIZE)  # stb_image_write's JPEG encoder (test inputs only) shifts negative ints
+  set_source_files_properties(test_preprocess.cpp PROPERTIES COMPILE_OPTIONS -fno-sanitize=shift-base)
+endif()
 mut3r_test(test_io test_io.cpp)
 set_tests_properties(test_io PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
@@ -39,9 +42,12 @@ target_link_libraries(test_random_model PRIVATE mut3r_pth)
 mut3r_test(test_golden test_golden.cpp)
 set_tests_properties(test_golden PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
-# Replaces the global allocator: its own binary, nothing else linked in.
-mut3r_test(test_no_alloc test_no_alloc.cpp)
-set_tests_properties(test_no_alloc PROPERTIES FIXTURES_REQUIRED golden_gguf)
+# Replaces the global allocator: its own binary, nothing else linked in (and not with the
+# sanitizers, whose allocator it would replace).
+if(NOT MUT3R_SANITIZE)
+  mut3r_test(test_no_alloc test_no_alloc.cpp)
+  set_tests_properties(test_no_alloc PROPERTIES FIXTURES_REQUIRED golden_gguf)
+endif()
 
 mut3r_test(test_cli test_cli.cpp)
 set_tests_properties(test_cli PROPERTIES FIXTURES_REQUIRED golden_gguf)

@@ -1361,7 +1361,7 @@ TEST_CASE("convert_checkpoint: storage records at addresses not aligned for floa
   // A record's data need not start at a multiple of 4 in the archive (here each one a byte
   // early: its local header's extra field one shorter, so its values are not the real ones).
   // Converted to f16 and Q8_0 they are read value by value, not through a misaligned float
-  // pointer (which the sanitizer build reports, and strict-alignment CPUs fault on).
+  // pointer (which tools/test.sh's sanitized build aborts on, and strict-alignment CPUs fault on).
   std::vector<uint8_t> b = read_bytes(golden("tiny-linear", "model.pth"));
   REQUIRE(!b.empty());
   int shifted = 0;

@@ -221,7 +221,7 @@ TEST_CASE("npy errors") {
 
 TEST_CASE("png with an empty IDAT chunk before the image data: decoded as without it") {
   // Legal PNG; stb_image would copy its zero bytes to a buffer it has not allocated yet
-  // (undefined behaviour that the sanitizer builds report), so the loader leaves such chunks out.
+  // (undefined behaviour: tools/test.sh's sanitized build aborts), so the loader leaves such chunks out.
   const int w = 9, h = 5;
   std::vector<uint8_t> px(size_t(w) * h * 3);
   for (size_t i = 0; i < px.size(); i++) px[i] = uint8_t(i * 37 + 11);

@@ -409,17 +409,19 @@ JpegScan jpeg_scan(const uint8_t* p, size_t n, size_t start) {
 
 // Orientation from a PNG eXIf chunk (the last one, as PIL keeps the last).
 // f(pos, type, len) for each whole chunk of the PNG p[0, n) (pos: the chunk's start, its data
-// at pos + 8), up to IEND or a chunk cut short; f returns false to stop.
+// at pos + 8), up to IEND or a chunk cut short; f returns false to stop. Returns where it
+// stopped: the start of the chunk f stopped at or that is cut short, or n.
 template <class F>
-void for_each_png_chunk(const uint8_t* p, size_t n, F&& f) {
+size_t for_each_png_chunk(const uint8_t* p, size_t n, F&& f) {
   size_t pos = 8;
   while (pos + 12 <= n) {
     const size_t len = size_t(p[pos]) << 24 | size_t(p[pos + 1]) << 16 | size_t(p[pos + 2]) << 8 | p[pos + 3];
-    if (len > n - pos - 12) break;
+    if (len > n - pos - 12) return pos;
     const uint8_t* type = p + pos + 4;
-    if (!f(pos, type, len) || std::memcmp(type, "IEND", 4) == 0) break;
+    if (!f(pos, type, len) || std::memcmp(type, "IEND", 4) == 0) return pos;
     pos += 12 + len;
   }
+  return std::min(pos, n);
 }
 
 int png_orientation(const uint8_t* p, size_t n) {
@@ -434,16 +436,22 @@ int png_orientation(const uint8_t* p, size_t n) {
 // stb_image allocates a PNG's compressed-data buffer at the first IDAT chunk with data: empty
 // IDAT chunks before it (legal PNG) have it copy zero bytes to a null pointer, which is
 // undefined behaviour. Those chunks carry nothing; *out is the file without them (false: there
-// are none, decode the file as it is).
+// are none, decode the file as it is). So too an empty IDAT whose CRC the file cuts short
+// (stb reads the chunk's data before its CRC): the file is cut before it, nothing can follow.
 bool png_without_leading_empty_idat(const uint8_t* p, size_t n, std::vector<uint8_t>* out) {
   std::vector<size_t> cut;  // starts of the 12-byte chunks to leave out
-  for_each_png_chunk(p, n, [&](size_t pos, const uint8_t* type, size_t len) {
+  bool data = false;        // an IDAT with data seen: stb has its buffer
+  const size_t end = for_each_png_chunk(p, n, [&](size_t pos, const uint8_t* type, size_t len) {
     if (std::memcmp(type, "IDAT", 4) != 0) return true;
-    if (len > 0) return false;  // the image data starts: stb allocates here
+    if (len > 0) {  // the image data starts: stb allocates here
+      data = true;
+      return false;
+    }
     cut.push_back(pos);
     return true;
   });
-  if (cut.empty()) return false;
+  const bool cut_tail = !data && end + 8 <= n && std::memcmp(p + end, "\0\0\0\0IDAT", 8) == 0;
+  if (cut.empty() && !cut_tail) return false;
   out->clear();
   out->reserve(n);
   size_t from = 0;
@@ -451,7 +459,7 @@ bool png_without_leading_empty_idat(const uint8_t* p, size_t n, std::vector<uint
     out->insert(out->end(), p + from, p + c);
     from = c + 12;
   }
-  out->insert(out->end(), p + from, p + n);
+  out->insert(out->end(), p + from, p + (cut_tail ? end : n));
   return true;
 }
 

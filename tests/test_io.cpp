@@ -251,6 +251,31 @@ TEST_CASE("png with an empty IDAT chunk before the image data: decoded as withou
   }
 }
 
+TEST_CASE("png cut short inside an empty IDAT chunk's CRC: an error, no undefined behaviour") {
+  // The file ends 8 to 11 bytes into an empty IDAT before any image data: stb_image reads the
+  // chunk's zero bytes (to a buffer it has not allocated) before it finds the CRC missing. The
+  // loader cuts the file before such a chunk; the sanitized build aborts on the copy otherwise.
+  const int w = 4, h = 3;
+  std::vector<uint8_t> px(size_t(w) * h * 3, 200);
+  const std::string p = out_dir() + "/cut_idat.png";
+  std::string err;
+  REQUIRE(mut3r::png_write_rgb8(p, px.data(), w, h, &err) == Status::ok);
+  auto file = read_bytes(p);
+  std::string s(file.begin(), file.end());
+  const size_t idat = s.find("IDAT");
+  REQUIRE(idat != std::string::npos);
+  const unsigned char empty[12] = {0, 0, 0, 0, 'I', 'D', 'A', 'T', 0x35, 0xAF, 0x06, 0x1E};
+  for (int crc_bytes = 0; crc_bytes < 4; crc_bytes++) {
+    CAPTURE(crc_bytes);
+    std::vector<uint8_t> edited(file.begin(), file.begin() + long(idat - 4));
+    edited.insert(edited.end(), empty, empty + 8 + crc_bytes);
+    mut3r::ImageU8 img;
+    err.clear();
+    CHECK(mut3r::decode_image(edited.data(), edited.size(), &img, &err) != Status::ok);
+    CHECK(!err.empty());
+  }
+}
+
 TEST_CASE("png gray16: exact values, re-decoded by stb_image") {
   const std::string d = out_dir();
   // Small image with extreme values, and one large enough for several stored blocks

@@ -219,25 +219,40 @@ TEST_CASE("npy errors") {
   CHECK(a.data == std::vector<float>(four, four + 4));
 }
 
+namespace {
+
+// A w x h RGB PNG of px written by png_write_rgb8, as bytes, and where its first IDAT chunk
+// starts (its length field).
+std::vector<uint8_t> png_file(const std::vector<uint8_t>& px, int w, int h, size_t* idat_chunk) {
+  const std::string p = out_dir() + "/idat_test.png";
+  std::string err;
+  REQUIRE(mut3r::png_write_rgb8(p, px.data(), w, h, &err) == Status::ok);
+  const auto file = read_bytes(p);
+  const std::string s(file.begin(), file.end());
+  const size_t idat = s.find("IDAT");
+  REQUIRE(idat != std::string::npos);
+  *idat_chunk = idat - 4;
+  return file;
+}
+// An empty IDAT chunk, with its CRC.
+const unsigned char kEmptyIdat[12] = {0, 0, 0, 0, 'I', 'D', 'A', 'T', 0x35, 0xAF, 0x06, 0x1E};
+
+}  // namespace
+
 TEST_CASE("png with an empty IDAT chunk before the image data: decoded as without it") {
   // Legal PNG; stb_image would copy its zero bytes to a buffer it has not allocated yet
   // (undefined behaviour: tools/test.sh's sanitized build aborts), so the loader leaves such chunks out.
   const int w = 9, h = 5;
   std::vector<uint8_t> px(size_t(w) * h * 3);
   for (size_t i = 0; i < px.size(); i++) px[i] = uint8_t(i * 37 + 11);
-  const std::string p = out_dir() + "/empty_idat.png";
+  size_t idat = 0;
+  const auto file = png_file(px, w, h, &idat);
   std::string err;
-  REQUIRE(mut3r::png_write_rgb8(p, px.data(), w, h, &err) == Status::ok);
-  auto file = read_bytes(p);
-  std::string s(file.begin(), file.end());
-  const size_t idat = s.find("IDAT");
-  REQUIRE(idat != std::string::npos);
-  const unsigned char empty[12] = {0, 0, 0, 0, 'I', 'D', 'A', 'T', 0x35, 0xAF, 0x06, 0x1E};
   for (int copies = 1; copies <= 2; copies++) {
     CAPTURE(copies);
-    std::vector<uint8_t> edited(file.begin(), file.begin() + long(idat - 4));
-    for (int c = 0; c < copies; c++) edited.insert(edited.end(), empty, empty + 12);
-    edited.insert(edited.end(), file.begin() + long(idat - 4), file.end());
+    std::vector<uint8_t> edited(file.begin(), file.begin() + long(idat));
+    for (int c = 0; c < copies; c++) edited.insert(edited.end(), kEmptyIdat, kEmptyIdat + 12);
+    edited.insert(edited.end(), file.begin() + long(idat), file.end());
     const std::string q = out_dir() + "/empty_idat_edited.png";
     {
       std::ofstream f(q, std::ios::binary);
@@ -256,21 +271,14 @@ TEST_CASE("png cut short inside an empty IDAT chunk's CRC: an error, no undefine
   // chunk's zero bytes (to a buffer it has not allocated) before it finds the CRC missing. The
   // loader cuts the file before such a chunk; the sanitized build aborts on the copy otherwise.
   const int w = 4, h = 3;
-  std::vector<uint8_t> px(size_t(w) * h * 3, 200);
-  const std::string p = out_dir() + "/cut_idat.png";
-  std::string err;
-  REQUIRE(mut3r::png_write_rgb8(p, px.data(), w, h, &err) == Status::ok);
-  auto file = read_bytes(p);
-  std::string s(file.begin(), file.end());
-  const size_t idat = s.find("IDAT");
-  REQUIRE(idat != std::string::npos);
-  const unsigned char empty[12] = {0, 0, 0, 0, 'I', 'D', 'A', 'T', 0x35, 0xAF, 0x06, 0x1E};
+  size_t idat = 0;
+  const auto file = png_file(std::vector<uint8_t>(size_t(w) * h * 3, 200), w, h, &idat);
   for (int crc_bytes = 0; crc_bytes < 4; crc_bytes++) {
     CAPTURE(crc_bytes);
-    std::vector<uint8_t> edited(file.begin(), file.begin() + long(idat - 4));
-    edited.insert(edited.end(), empty, empty + 8 + crc_bytes);
+    std::vector<uint8_t> edited(file.begin(), file.begin() + long(idat));
+    edited.insert(edited.end(), kEmptyIdat, kEmptyIdat + 8 + crc_bytes);
     mut3r::ImageU8 img;
-    err.clear();
+    std::string err;
     CHECK(mut3r::decode_image(edited.data(), edited.size(), &img, &err) != Status::ok);
     CHECK(!err.empty());
   }

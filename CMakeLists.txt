@@ -13,8 +13,8 @@ option(MUT3R_OPENMP "Use OpenMP threads in the kernels" ON)
 option(MUT3R_BUILD_TESTS "Build the doctest suite" ON)
 option(MUT3R_BUILD_BENCH "Build the benchmarks" ON)
 # AddressSanitizer + UndefinedBehaviorSanitizer on everything built here (tools/test.sh runs
-# the input-handling tests so): any report aborts the process, so a test fails on it.
-option(MUT3R_SANITIZE "Build with -fsanitize=address,undefined (tests of bad input)" OFF)
+# the test suite so, test_no_alloc aside): any report aborts the process, so a test fails on it.
+option(MUT3R_SANITIZE "Build with -fsanitize=address,undefined, every report fatal" OFF)
 if(MUT3R_SANITIZE)
   add_compile_options(-fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer)
   add_link_options(-fsanitize=address,undefined)

@@ -407,7 +407,6 @@ JpegScan jpeg_scan(const uint8_t* p, size_t n, size_t start) {
   return r;
 }
 
-// Orientation from a PNG eXIf chunk (the last one, as PIL keeps the last).
 // f(pos, type, len) for each whole chunk of the PNG p[0, n) (pos: the chunk's start, its data
 // at pos + 8), up to IEND or a chunk cut short; f returns false to stop. Returns where it
 // stopped: the start of the chunk f stopped at or that is cut short, or n.
@@ -424,6 +423,7 @@ size_t for_each_png_chunk(const uint8_t* p, size_t n, F&& f) {
   return std::min(pos, n);
 }
 
+// Orientation from a PNG eXIf chunk (the last one, as PIL keeps the last).
 int png_orientation(const uint8_t* p, size_t n) {
   int orientation = 1;
   for_each_png_chunk(p, n, [&](size_t pos, const uint8_t* type, size_t len) {

@@ -82,7 +82,9 @@ check_isa_objects() {
 
 # The int8 GEMM's micro-kernels (Q8Gemm::ukernel_upto, the tile loop's body) must call
 # nothing: a call there (an epilogue helper the inliner left out of line) makes the compiler
-# keep the whole tile around it differently, and it once cost the 224 q8_0 decoder 5%.
+# keep the whole tile around it differently, and it once cost the 224 q8_0 decoder 5%. Checked
+# on the x86 objects only: the ARM ones still call gelu_v in the tile epilogue (forced inline
+# there, GCC leaves xsimd's NEON operators out of line instead, see simd_body.h).
 q8_microkernel_calls() {
   "$OBJDUMP" -d -C --no-show-raw-insn "$1" |
     awk '/^[0-9a-f]+ <.*>:$/ { fn = $0; q8 = (fn ~ /Q8Gemm<.*::ukernel/); next }

@@ -25,6 +25,8 @@ find_path(STB_INCLUDE_DIR stb_image.h PATH_SUFFIXES stb REQUIRED)
 
 if(MUT3R_OPENMP)
   find_package(OpenMP REQUIRED COMPONENTS CXX)
+else()
+  add_compile_options(-Wno-unknown-pragmas)  # the kernels' omp pragmas, then one thread
 endif()
 
 # Warnings for our own targets only.

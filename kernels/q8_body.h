@@ -370,7 +370,8 @@ struct Q8Gemm {
   // pixels, already in cache.
   static void run(const float* x, int64_t M, int64_t ldx, const Q8Act& qa, const Q8Rows& w,
                   const Epi& e, bool load_c, float* y, int64_t ldy) {
-    const int64_t N = w.n, nbk = w.nbk, K = nbk * kQ8Block;
+    const int64_t N = w.n, nbk = w.nbk;
+    [[maybe_unused]] const int64_t K = nbk * kQ8Block;  // the thread count's work estimate
     const int64_t np = (N + NR - 1) / NR;
     const int nkb = int((nbk + KCB - 1) / KCB);
     const int kcb = int((nbk + nkb - 1) / nkb);

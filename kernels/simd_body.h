@@ -866,7 +866,7 @@ struct Body {
     auto align16 = [](float* p) {
       return reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(p) + 63) & ~uintptr_t(63));
     };
-    const int used = std::min(T, threads_for(double(a.n_q) * nk * hd * a.n_heads * 2));
+    [[maybe_unused]] const int used = std::min(T, threads_for(double(a.n_q) * nk * hd * a.n_heads * 2));
     const int64_t n_items = int64_t(a.n_heads) * nqb;
     // The probe's sums per chunk of items (att_probe_chunks), after the threads' areas.
     const int64_t n_chunks = std::min<int64_t>(n_items, att_probe_chunks(T));

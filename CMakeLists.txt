@@ -9,9 +9,19 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
 endif()
 
+# Built on its own, mut3r builds everything; as a subdirectory of another project
+# (add_subdirectory), only the libraries unless asked.
+if(CMAKE_SOURCE_DIR STREQUAL PROJECT_SOURCE_DIR)
+  set(_mut3r_top_level ON)
+else()
+  set(_mut3r_top_level OFF)
+endif()
 option(MUT3R_OPENMP "Use OpenMP threads in the kernels" ON)
-option(MUT3R_BUILD_TESTS "Build the doctest suite" ON)
-option(MUT3R_BUILD_BENCH "Build the benchmarks" ON)
+option(MUT3R_BUILD_APPS "Build mut3r_edge and mut3r_convert" ${_mut3r_top_level})
+option(MUT3R_BUILD_TESTS "Build the doctest suite (needs the apps)" ${_mut3r_top_level})
+option(MUT3R_BUILD_BENCH "Build the benchmarks" ${_mut3r_top_level})
+option(MUT3R_INSTALL "Install rules: libraries, headers, CMake package, pkg-config file, apps"
+       ${_mut3r_top_level})
 # AddressSanitizer + UndefinedBehaviorSanitizer on everything built here (tools/test.sh runs
 # the test suite so, test_no_alloc aside): any report aborts the process, so a test fails on it.
 option(MUT3R_SANITIZE "Build with -fsanitize=address,undefined, every report fatal" OFF)
@@ -34,9 +44,12 @@ function(mut3r_warnings target)
   target_compile_options(${target} PRIVATE -Wall -Wextra -Wno-unused-parameter)
 endfunction()
 
+include(GNUInstallDirs)
 add_subdirectory(kernels)
 add_subdirectory(lib)
-add_subdirectory(apps)
+if(MUT3R_BUILD_APPS OR MUT3R_BUILD_TESTS)
+  add_subdirectory(apps)
+endif()
 if(MUT3R_BUILD_TESTS)
   enable_testing()
   add_subdirectory(tests)

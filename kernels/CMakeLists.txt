@@ -13,7 +13,8 @@ add_library(mut3r_kernels STATIC
   runtime.cpp
   dispatch.cpp
 )
-target_include_directories(mut3r_kernels PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+# kernels.h: for the library, the tests and the benchmarks; not installed.
+target_include_directories(mut3r_kernels PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}>)
 if(MUT3R_OPENMP)
   target_link_libraries(mut3r_kernels PUBLIC OpenMP::OpenMP_CXX)
 endif()

@@ -68,6 +68,33 @@ set_tests_properties(test_outputs PROPERTIES FIXTURES_REQUIRED golden_gguf)
 mut3r_test(test_bad_input test_bad_input.cpp)
 set_tests_properties(test_bad_input PROPERTIES FIXTURES_REQUIRED golden_gguf)
 
+# The C API from C (consumer/golden_run.c as strict C99, mut3r_c.h as C89).
+mut3r_test(test_c_api test_c_api.cpp consumer/golden_run.c consumer/c89_header.c)
+target_include_directories(test_c_api PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+set_target_properties(test_c_api PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
+set_source_files_properties(consumer/golden_run.c PROPERTIES
+  COMPILE_OPTIONS "-Wall;-Wextra;-pedantic-errors;-Werror")
+set_source_files_properties(consumer/c89_header.c PROPERTIES
+  COMPILE_OPTIONS "-std=c89;-Wall;-Wextra;-pedantic-errors;-Werror")
+set_tests_properties(test_c_api PROPERTIES FIXTURES_REQUIRED golden_gguf)
+
+# The installed package seen from an application (install_test.cmake): not with the sanitizers
+# (an application would have to link their runtimes), nor without the install rules.
+find_program(MUT3R_PKG_CONFIG NAMES pkg-config pkgconf)
+if(MUT3R_INSTALL AND NOT MUT3R_SANITIZE AND NOT CMAKE_CROSSCOMPILING)
+  if(NOT MUT3R_PKG_CONFIG)
+    message(FATAL_ERROR "pkg-config not found (Debian package pkgconf): the install test needs it")
+  endif()
+  add_test(NAME install_consumer
+    COMMAND ${CMAKE_COMMAND} -DBUILD=${PROJECT_BINARY_DIR} -DSRC=${CMAKE_CURRENT_SOURCE_DIR}/consumer
+            -DWORK=${CMAKE_CURRENT_BINARY_DIR}/install_consumer -DMODEL=${MUT3R_TEST_OUT}/tiny-dpt.gguf
+            -DGOLDEN=${MUT3R_TEST_DATA}/golden/tiny-dpt -DCC=${CMAKE_C_COMPILER}
+            -DCXX=${CMAKE_CXX_COMPILER} -DPKG_CONFIG=${MUT3R_PKG_CONFIG}
+            -P ${CMAKE_CURRENT_SOURCE_DIR}/install_test.cmake)
+  set_tests_properties(install_consumer PROPERTIES FIXTURES_REQUIRED golden_gguf
+                       ENVIRONMENT "OMP_WAIT_POLICY=PASSIVE")
+endif()
+
 # The benchmarks' analytic model of a frame (bench/frame_macs.*).
 mut3r_test(test_frame_macs test_frame_macs.cpp ${PROJECT_SOURCE_DIR}/bench/frame_macs.cpp)
 target_include_directories(test_frame_macs PRIVATE ${PROJECT_SOURCE_DIR}/bench)

@@ -3,7 +3,7 @@
 #   tools/install-deps.sh          native build and tests
 #   tools/install-deps.sh --cross  also the ARM cross compilers and qemu-user
 set -euo pipefail
-pkgs=(build-essential cmake libomp-dev libxsimd-dev libstb-dev doctest-dev)
+pkgs=(build-essential cmake pkgconf libomp-dev libxsimd-dev libstb-dev doctest-dev)
 if [ "${1:-}" = "--cross" ]; then
   pkgs+=(g++-aarch64-linux-gnu g++-arm-linux-gnueabihf qemu-user)
 fi

@@ -1,4 +1,4 @@
-add_executable(mut3r_edge mut3r_edge.cpp)
+add_executable(mut3r_edge mut3r_edge.cpp stdin_frames.cpp)
 target_link_libraries(mut3r_edge PRIVATE mut3r)
 mut3r_warnings(mut3r_edge)
 

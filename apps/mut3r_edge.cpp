@@ -1,6 +1,7 @@
 // mut3r_edge: runs a CUT3R model over a sequence of frames and writes point clouds, depth,
 // confidence and camera trajectories. See docs/cli.md.
 #include <dirent.h>
+#include <signal.h>
 #include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/types.h>
@@ -24,6 +25,7 @@
 #include "mut3r/image.h"
 #include "mut3r/io.h"
 #include "mut3r/mut3r.h"
+#include "stdin_frames.h"
 
 namespace {
 
@@ -49,7 +51,13 @@ void print_usage(FILE* f) {
           "Runs the CUT3R model MODEL.gguf over the frames in order (one recurrent stream) and\n"
           "writes the reconstruction to OUTDIR (created if missing, with its parents).\n"
           "FRAME is one or more image files (PNG, JPEG, BMP), in the order given, or exactly one\n"
-          "folder: its files ending in .jpg .jpeg .png .bmp (any case), sorted by name.\n"
+          "folder: its files ending in .jpg .jpeg .png .bmp (any case), sorted by name, or '-':\n"
+          "frames from standard input, each run as it arrives, until the end of the stream:\n"
+          "binary PNM images one after another (P6 colour or P5 grey, 8 or 16 bits; e.g.\n"
+          "ffmpeg ... -f image2pipe -c:v ppm -), or with --raw WxH headerless RGB24 frames\n"
+          "(ffmpeg ... -f rawvideo -pix_fmt rgb24 -). SIGINT or SIGTERM (Ctrl-C) stops a run\n"
+          "after the frame in progress with every output of the frames done complete; the\n"
+          "exit status is then 128 + the signal's number. A second signal ends it at once.\n"
           "\n"
           "options:\n"
           "  -m, --model FILE    model weights (GGUF, from mut3r_convert); required\n"
@@ -58,6 +66,8 @@ void print_usage(FILE* f) {
           "                      patch size (16). Frames are preprocessed at long side max(W,H)\n"
           "                      (or --long-side) and must come out at exactly WxH.\n"
           "                      Default: the size the first frame preprocesses to.\n"
+          "  --raw WxH           frames on standard input ('-') are headerless RGB24 of WxH\n"
+          "                      pixels (3 * W * H bytes each), not PNM images\n"
           "  --long-side N       long side for CUT3R's preprocessing (resize + centre crop);\n"
           "                      224 selects CUT3R's square mode. Default: max(W,H) of --size,\n"
           "                      else the model's training size. All frames must preprocess to\n"
@@ -197,6 +207,7 @@ struct Options {
   std::string outdir;
   bool has_size = false;
   int size_w = 0, size_h = 0;
+  int raw_w = 0, raw_h = 0;  // --raw: headerless RGB24 frames on standard input
   bool has_long_side = false;
   int long_side = 0;
   int threads = 0;
@@ -261,6 +272,13 @@ Options parse_args(int argc, char** argv) {
       if (!parse_size(v, &o.size_w, &o.size_h))
         usage_error("bad --size '" + v + "': expected WxH with positive integers, e.g. 512x384");
       o.has_size = true;
+    } else if (name == "--raw") {
+      std::string v = value();
+      if (!parse_size(v, &o.raw_w, &o.raw_h) || o.raw_w > mut3r::kMaxImageSide ||
+          o.raw_h > mut3r::kMaxImageSide ||
+          int64_t(o.raw_w) * o.raw_h > mut3r::kMaxImagePixels)
+        usage_error("bad --raw '" + v + "': expected WxH, the size of the RGB24 frames on "
+                    "standard input, e.g. 640x480");
     } else if (name == "--long-side") {
       std::string v = value();
       if (!parse_int(v, 1, 1 << 16, &o.long_side))
@@ -369,6 +387,11 @@ Options parse_args(int argc, char** argv) {
   if (o.model.empty()) usage_error("no model given (-m MODEL.gguf; see --help)");
   if (o.outdir.empty()) usage_error("no output folder given (-o OUTDIR; see --help)");
   if (o.inputs.empty()) usage_error("no frames given (FRAME... or a folder; see --help)");
+  const bool from_stdin = std::find(o.inputs.begin(), o.inputs.end(), "-") != o.inputs.end();
+  if (from_stdin && o.inputs.size() != 1)
+    usage_error("'-' (frames from standard input) must be the only FRAME");
+  if (o.raw_w > 0 && !from_stdin)
+    usage_error("--raw is for frames on standard input: give '-' as the FRAME");
   return o;
 }
 
@@ -523,9 +546,33 @@ void write_npy(const std::string& path, const float* data, const std::vector<int
 
 // ---- the run -------------------------------------------------------------------------------
 
+// Set by SIGINT / SIGTERM (to the signal's number): the run stops after the frame in progress,
+// with every output of the frames done complete (points.ply's header included).
+volatile std::sig_atomic_t g_stop_signal = 0;
+
+void on_stop_signal(int sig) { g_stop_signal = sig; }
+
+void install_stop_handlers() {
+  struct sigaction sa;
+  std::memset(&sa, 0, sizeof sa);
+  sa.sa_handler = on_stop_signal;
+  sigemptyset(&sa.sa_mask);
+  // SA_RESETHAND: a second signal acts as usual and ends the program at once.
+  sa.sa_flags = SA_RESETHAND;
+  sigaction(SIGINT, &sa, nullptr);
+  sigaction(SIGTERM, &sa, nullptr);
+  // The products are files: a reader of the progress lines that goes away (stderr piped into
+  // `head`, a log collector restarting) must not end the run with its outputs half written.
+  signal(SIGPIPE, SIG_IGN);
+}
+
 int run(const Options& o) {
-  const std::vector<Frame> frames = list_frames(o.inputs);
-  const int n_frames = int(frames.size());
+  const bool from_stdin = o.inputs.size() == 1 && o.inputs[0] == "-";
+  std::vector<Frame> frames;
+  if (!from_stdin) frames = list_frames(o.inputs);
+  const int n_frames = from_stdin ? -1 : int(frames.size());  // -1: a stream, count unknown
+  StdinFrames stdin_frames(0, o.raw_w, o.raw_h, &g_stop_signal);
+  install_stop_handlers();
 
   mut3r::Model model;
   std::string err;
@@ -558,24 +605,51 @@ int run(const Options& o) {
   if (long_side <= 0)
     run_error("model " + o.model + " has no training size: give --long-side or --size");
 
+  // Frame t into img (its name, for messages, into frame_name); false when there are no more
+  // frames or a stop signal came.
+  mut3r::ImageU8 img;
+  std::string frame_name;
+  auto next_frame = [&](int t) -> bool {
+    if (!from_stdin) {
+      if (t >= n_frames || g_stop_signal) return false;
+      frame_name = frames[size_t(t)].name;
+      if (mut3r::load_image(frames[size_t(t)].path, &img, &err) != mut3r::Status::ok)
+        run_error("frame " + frame_name + ": " + (err.empty() ? "cannot decode" : err));
+      return true;
+    }
+    frame_name = "stdin:" + std::to_string(t);
+    std::string why;
+    switch (stdin_frames.next(&img, &why)) {
+      case StdinFrames::Result::frame: return true;
+      case StdinFrames::Result::end:
+      case StdinFrames::Result::stopped: return false;
+      case StdinFrames::Result::error: break;
+    }
+    run_error(why);
+  };
+
   // The first frame fixes the input size (its decoding time counts as its load time).
   const auto first_load_t0 = Clock::now();
-  mut3r::ImageU8 img;
-  if (mut3r::load_image(frames[0].path, &img, &err) != mut3r::Status::ok)
-    run_error("frame " + frames[0].name + ": " + (err.empty() ? "cannot decode" : err));
+  if (!next_frame(0)) {
+    if (g_stop_signal) {
+      fprintf(stderr, "%s: stopped by signal %d before the first frame\n", kProg, int(g_stop_signal));
+      return 128 + int(g_stop_signal);
+    }
+    run_error("no frames on standard input");
+  }
   // Preprocessing plan (tables + scratch allocated here, not per frame) for this source size.
   mut3r::Preprocessor pre;
   if (pre.plan(img.width, img.height, long_side, &err) != mut3r::Status::ok)
-    run_error("frame " + frames[0].name + ": " + err);
+    run_error("frame " + frame_name + ": " + err);
   const double first_load_ms = ms_since(first_load_t0, Clock::now());
   const int W = pre.out_width(), H = pre.out_height();
   if (o.has_size && (W != o.size_w || H != o.size_h))
-    run_error("frame " + frames[0].name + " (" + std::to_string(img.width) + "x" +
+    run_error("frame " + frame_name + " (" + std::to_string(img.width) + "x" +
               std::to_string(img.height) + ") preprocesses to " + std::to_string(W) + "x" +
               std::to_string(H) + " at long side " + std::to_string(long_side) + ", not --size " +
               std::to_string(o.size_w) + "x" + std::to_string(o.size_h));
   if (W <= 0 || H <= 0 || W % patch != 0 || H % patch != 0)
-    run_error("frame " + frames[0].name + " preprocesses to " + std::to_string(W) + "x" +
+    run_error("frame " + frame_name + " preprocesses to " + std::to_string(W) + "x" +
               std::to_string(H) + " at long side " + std::to_string(long_side) +
               ", not a positive multiple of the patch size " + std::to_string(patch));
 
@@ -664,46 +738,48 @@ int run(const Options& o) {
                       std::make_pair(write_rgb, "rgb"), std::make_pair(sel.pose, "pose"),
                       std::make_pair(sel.motion && (gated || o.npy), "motion")})
       if (item.first) list += std::string(list.empty() ? "" : ",") + item.second;
-    fprintf(stderr, "%s: %d frame%s at %dx%d (long side %d), model %s, gating %s, outputs %s\n",
-            kProg, n_frames, n_frames == 1 ? "" : "s", W, H, long_side, o.model.c_str(), g.c_str(),
+    const std::string what =
+        from_stdin ? std::string("frames from standard input (") + stdin_frames.format() + ")"
+                   : std::to_string(n_frames) + (n_frames == 1 ? " frame" : " frames");
+    fprintf(stderr, "%s: %s at %dx%d (long side %d), model %s, gating %s, outputs %s\n", kProg,
+            what.c_str(), W, H, long_side, o.model.c_str(), g.c_str(),
             list.empty() ? "none" : list.c_str());
   }
 
   Stat st_total, st_load, st_step, st_write, st_ref;
-  for (int t = 0; t < n_frames; t++) {
-    const Frame& fr = frames[t];
-    const auto t0 = Clock::now();
-    if (t > 0 && mut3r::load_image(fr.path, &img, &err) != mut3r::Status::ok)
-      run_error("frame " + fr.name + ": " + (err.empty() ? "cannot decode" : err));
+  int frames_done = 0;
+  for (int t = 0;; t++) {
+    const auto t0 = Clock::now();  // frames from standard input: their wait counts as load
+    if (t > 0 && !next_frame(t)) break;
     // A frame of another source size needs a new plan; its output must keep the size.
     if (img.width != pre.src_width() || img.height != pre.src_height()) {
       if (pre.plan(img.width, img.height, long_side, &err) != mut3r::Status::ok)
-        run_error("frame " + fr.name + ": " + err);
+        run_error("frame " + frame_name + ": " + err);
     }
     const int w = pre.out_width(), h = pre.out_height();
     if (w != W || h != H)
-      run_error("frame " + fr.name + " (" + std::to_string(img.width) + "x" +
+      run_error("frame " + frame_name + " (" + std::to_string(img.width) + "x" +
                 std::to_string(img.height) + ") preprocesses to " + std::to_string(w) + "x" +
                 std::to_string(h) + ", but the input size is " + std::to_string(W) + "x" +
                 std::to_string(H) + (o.has_size ? " (--size)" : " (from the first frame)") +
                 ": all frames need the same aspect ratio");
     if (pre.run(img, chw.data(), &err) != mut3r::Status::ok)
-      run_error("frame " + fr.name + ": preprocessing failed: " + err);
+      run_error("frame " + frame_name + ": preprocessing failed: " + err);
     const auto t1 = Clock::now();
 
     mut3r::FrameOutputs out;
     if (stream.step(chw.data(), &out, &err) != mut3r::Status::ok)
-      run_error("frame " + fr.name + ": model step failed: " + err);
+      run_error("frame " + frame_name + ": model step failed: " + err);
     if (out.width != W || out.height != H ||
         (sel.self && (!out.pts3d_in_self_view || !out.conf_self)) ||
         (write_world && (!out.pts3d_in_other_view || !out.conf)) || (write_rgb && !out.rgb))
-      run_error("frame " + fr.name + ": the engine did not return the outputs asked for");
+      run_error("frame " + frame_name + ": the engine did not return the outputs asked for");
     auto t2 = Clock::now();
     double ref_ms = 0;
     if (!o.compare.empty()) {  // the reference's step is timed apart from the frame's
       mut3r::FrameOutputs ref_out;
       if (ref_stream.step(chw.data(), &ref_out, &err) != mut3r::Status::ok)
-        run_error("frame " + fr.name + ": reference model step failed: " + err);
+        run_error("frame " + frame_name + ": reference model step failed: " + err);
       comparison.add(out, ref_out);
       const auto t2r = Clock::now();
       ref_ms = ms_since(t2, t2r);
@@ -741,7 +817,10 @@ int run(const Options& o) {
       write_npy(frame_file(depth_dir, "%06d.npy", t), depth.data(), shape_hw);
       write_npy(frame_file(conf_dir, "%06d.npy", t), C, shape_hw);
     }
-    if (traj) fprintf(traj, "%s\n", mut3r::tum_line(double(t), out.camera_pose).c_str());
+    if (traj) {  // flushed per frame: a stream's trajectory can be followed as it grows
+      fprintf(traj, "%s\n", mut3r::tum_line(double(t), out.camera_pose).c_str());
+      fflush(traj);
+    }
     const float* motion = out.gated && out.motion ? out.motion : no_motion.data();
     if (motion_files) {
       write_npy(frame_file(motion_dir, "%06d.npy", t), motion, shape_grid);
@@ -778,10 +857,16 @@ int run(const Options& o) {
     st_load.add(ms_since(t0, t1) + extra);
     st_step.add(ms_since(t1, t2));
     st_write.add(ms_since(t2, t3));
-    if (!o.quiet)
-      fprintf(stderr, "frame %d/%d %s  %.1f ms\n", t + 1, n_frames, base_name(fr.name).c_str(),
+    frames_done = t + 1;
+    if (!o.quiet && n_frames >= 0)
+      fprintf(stderr, "frame %d/%d %s  %.1f ms\n", t + 1, n_frames, base_name(frame_name).c_str(),
               total);
+    else if (!o.quiet)
+      fprintf(stderr, "frame %d %s  %.1f ms\n", t + 1, frame_name.c_str(), total);
   }
+  if (g_stop_signal && !o.quiet)
+    fprintf(stderr, "%s: stopped by signal %d after %d frame%s; their outputs are complete\n",
+            kProg, int(g_stop_signal), frames_done, frames_done == 1 ? "" : "s");
 
   if (sel.self && ply.finish(&why) != mut3r::Status::ok) run_error(why);
   if (traj) {
@@ -793,10 +878,10 @@ int run(const Options& o) {
 
   if (!o.quiet) {
     if (sel.self)
-      fprintf(stderr, "%s: %d frames, %llu points (conf_self > %g) -> %s\n", kProg, n_frames,
+      fprintf(stderr, "%s: %d frames, %llu points (conf_self > %g) -> %s\n", kProg, frames_done,
               (unsigned long long)ply.count(), double(o.conf_thr), o.outdir.c_str());
     else
-      fprintf(stderr, "%s: %d frames -> %s\n", kProg, n_frames, o.outdir.c_str());
+      fprintf(stderr, "%s: %d frames -> %s\n", kProg, frames_done, o.outdir.c_str());
     fprintf(stderr, "  per frame        mean %8.1f ms  min %8.1f ms  max %8.1f ms\n",
             st_total.mean(), st_total.min, st_total.max);
     fprintf(stderr, "  load+preprocess  mean %8.1f ms  min %8.1f ms  max %8.1f ms\n",
@@ -821,7 +906,7 @@ int run(const Options& o) {
            comparison.report().c_str());
     fflush(stdout);
   }
-  return kExitOk;
+  return g_stop_signal ? 128 + int(g_stop_signal) : kExitOk;
 }
 
 // Messages from the library may span lines; the CLI prints one.

@@ -3,6 +3,7 @@
 
 #include <dirent.h>
 #include <fcntl.h>
+#include <signal.h>
 #include <spawn.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
@@ -18,6 +19,7 @@
 #include <string>
 #include <vector>
 
+#include "mut3r/image.h"
 #include "mut3r/io.h"
 
 #include "test_stb.h"
@@ -79,8 +81,10 @@ struct Run {
   std::string out, err;  // stdout, stderr
 };
 
-// Runs mut3r_edge with `args` (no shell), capturing stdout and stderr.
-Run run_edge(const std::vector<std::string>& args, const std::string& log_dir) {
+// Runs mut3r_edge with `args` (no shell), capturing stdout and stderr; standard input from the
+// file stdin_path if given.
+Run run_edge(const std::vector<std::string>& args, const std::string& log_dir,
+             const std::string& stdin_path = "") {
   const std::string out_path = log_dir + "/stdout.txt", err_path = log_dir + "/stderr.txt";
   std::vector<std::string> argv_s = {MUT3R_EDGE_EXE};
   argv_s.insert(argv_s.end(), args.begin(), args.end());
@@ -92,6 +96,7 @@ Run run_edge(const std::vector<std::string>& args, const std::string& log_dir) {
   posix_spawn_file_actions_init(&fa);
   posix_spawn_file_actions_addopen(&fa, 1, out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
   posix_spawn_file_actions_addopen(&fa, 2, err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  if (!stdin_path.empty()) posix_spawn_file_actions_addopen(&fa, 0, stdin_path.c_str(), O_RDONLY, 0);
   pid_t pid = 0;
   Run r;
   int rc = posix_spawn(&pid, argv[0], &fa, nullptr, argv.data(), environ);
@@ -760,4 +765,245 @@ TEST_CASE("cli: --outputs writes only what is asked, the same bytes as a run wit
   k.insert(k.end(), motion_files.begin(), motion_files.end());
   k.erase(std::remove_if(k.begin(), k.end(), [](const std::string& s) { return s[0] == '_'; }), k.end());
   expect(run_with("default", {}), k);
+}
+
+namespace {
+
+std::vector<mut3r::ImageU8> golden_frames(const std::string& model) {
+  std::vector<mut3r::ImageU8> frames(6);
+  for (int t = 0; t < 6; t++) {
+    std::string err;
+    REQUIRE_MESSAGE(mut3r::load_image(golden(model) + "/frames/frame_" + idx3(t) + ".png", &frames[size_t(t)],
+                                      &err) == Status::ok,
+                    err);
+  }
+  return frames;
+}
+
+// One binary PNM image of im: P6 (or P5 from the red channel when grey), samples scaled to
+// 0..maxval (16-bit big-endian when maxval > 255); `header` replaces the default header.
+std::string pnm(const mut3r::ImageU8& im, int maxval = 255, bool grey = false, std::string header = "") {
+  if (header.empty())
+    header = std::string(grey ? "P5" : "P6") + " " + std::to_string(im.width) + " " +
+             std::to_string(im.height) + " " + std::to_string(maxval) + "\n";
+  std::string s = header;
+  const size_t n = size_t(im.width) * size_t(im.height);
+  for (size_t i = 0; i < n; i++)
+    for (int c = 0; c < (grey ? 1 : 3); c++) {
+      const uint32_t v = (uint32_t(im.rgb[3 * i + size_t(c)]) * uint32_t(maxval) + 127) / 255;
+      if (maxval > 255) s += char(v >> 8);
+      s += char(v & 255);
+    }
+  return s;
+}
+
+void write_file(const std::string& path, const std::string& bytes) {
+  std::ofstream f(path, std::ios::binary);
+  f.write(bytes.data(), std::streamsize(bytes.size()));
+}
+
+// Every file of run folder `a` has the same bytes in `b`, and no other file is there.
+void check_same_outputs(const std::string& a, const std::string& b) {
+  const std::vector<std::string> fa = list_files(a);
+  CHECK(fa.size() > 20);
+  CHECK(fa == list_files(b));
+  for (const std::string& f : fa) {
+    CAPTURE(f);
+    CHECK(read_text(a + f) == read_text(b + f));
+  }
+}
+
+// points.ply is a complete file: its vertex count matches its size. Returns the count.
+unsigned long long ply_points(const std::string& path) {
+  const std::string ply = read_text(path);
+  const size_t he = ply.find("end_header\n"), ev = ply.find("element vertex ");
+  REQUIRE(he != std::string::npos);
+  REQUIRE(ev != std::string::npos);
+  const unsigned long long n = strtoull(ply.c_str() + ev + 15, nullptr, 10);
+  CHECK(ply.size() == he + 11 + 15 * n);
+  return n;
+}
+
+int count_lines(const std::string& text, char skip_prefix) {
+  int n = 0;
+  std::istringstream in(text);
+  for (std::string line; std::getline(in, line);)
+    if (!line.empty() && line[0] != skip_prefix) n++;
+  return n;
+}
+
+}  // namespace
+
+TEST_CASE("cli: frames from standard input as PNM (8 and 16 bits, grey) or raw RGB24: the files' outputs") {
+  const std::string model = gguf("tiny-dpt");
+  REQUIRE_MESSAGE(exists(model), "run convert_golden_models first");
+  const std::string d = fresh_dir("stdin");
+  const std::vector<mut3r::ImageU8> frames = golden_frames("tiny-dpt");
+  const std::vector<std::string> common = {"-m", model, "--npy", "--threads", "1"};
+  auto args = [&](const std::string& out, std::vector<std::string> more) {
+    std::vector<std::string> a = common;
+    a.push_back("-o");
+    a.push_back(d + "/" + out);
+    a.insert(a.end(), more.begin(), more.end());
+    return a;
+  };
+  const Run ref = run_edge(args("files", {golden("tiny-dpt") + "/frames"}), d);
+  REQUIRE_MESSAGE(ref.code == 0, describe(ref));
+
+  // PNM: a header with a comment and odd whitespace, a 16-bit frame, whitespace between images.
+  std::string stream = pnm(frames[0], 255, false, "P6\n# a comment\n80\t 48\r\n255\n");
+  stream += pnm(frames[1], 65535);
+  for (int t = 2; t < 6; t++) stream += pnm(frames[size_t(t)]) + (t == 3 ? "\n" : "");
+  write_file(d + "/frames.ppm", stream);
+  const Run r = run_edge(args("pnm", {"-"}), d, d + "/frames.ppm");
+  INFO(describe(r));
+  REQUIRE(r.code == 0);
+  CHECK(r.err.find("frames from standard input (PNM") != std::string::npos);
+  CHECK(r.err.find("frame 6 stdin:5") != std::string::npos);
+  check_same_outputs(d + "/files", d + "/pnm");
+
+  std::string raw;
+  for (const auto& f : frames) raw.append(reinterpret_cast<const char*>(f.rgb.data()), f.rgb.size());
+  write_file(d + "/frames.rgb", raw);
+  const Run rr = run_edge(args("raw", {"--raw", "80x48", "-"}), d, d + "/frames.rgb");
+  INFO(describe(rr));
+  REQUIRE(rr.code == 0);
+  CHECK(rr.err.find("raw RGB24") != std::string::npos);
+  check_same_outputs(d + "/files", d + "/raw");
+
+  // P5 (grey, 8 and 16 bits) against the same grey frames as PNG files.
+  mkdir((d + "/grey").c_str(), 0777);
+  std::string grey_stream;
+  for (int t = 0; t < 3; t++) {
+    mut3r::ImageU8 g = frames[size_t(t)];
+    for (size_t i = 0; i < g.rgb.size(); i += 3) g.rgb[i + 1] = g.rgb[i + 2] = g.rgb[i];
+    std::string err;
+    REQUIRE(mut3r::png_write_rgb8(d + "/grey/frame_" + idx3(t) + ".png", g.rgb.data(), g.width, g.height,
+                                  &err) == Status::ok);
+    grey_stream += pnm(g, t == 1 ? 1023 : 255, true);
+  }
+  write_file(d + "/grey.pgm", grey_stream);
+  REQUIRE(run_edge(args("grey_files", {d + "/grey"}), d).code == 0);
+  const Run rg = run_edge(args("grey_pnm", {"-"}), d, d + "/grey.pgm");
+  INFO(describe(rg));
+  REQUIRE(rg.code == 0);
+  check_same_outputs(d + "/grey_files", d + "/grey_pnm");
+}
+
+TEST_CASE("cli: frames from standard input: bad or cut streams end the run with an error") {
+  const std::string model = gguf("tiny-dpt");
+  REQUIRE_MESSAGE(exists(model), "run convert_golden_models first");
+  const std::string d = fresh_dir("stdin_bad");
+  const std::vector<mut3r::ImageU8> frames = golden_frames("tiny-dpt");
+  auto run_stdin = [&](const std::string& name, const std::string& bytes, std::vector<std::string> more = {}) {
+    write_file(d + "/" + name + ".in", bytes);
+    std::vector<std::string> a = {"-m", model, "-o", d + "/" + name, "--threads", "1"};
+    a.insert(a.end(), more.begin(), more.end());
+    a.push_back("-");
+    return run_edge(a, d, d + "/" + name + ".in");
+  };
+  // Cut inside frame 2: frames 0 and 1 are written, points.ply is complete.
+  const std::string two = pnm(frames[0]) + pnm(frames[1]);
+  check_error(run_stdin("cut", two + pnm(frames[2]).substr(0, 5000)), 1, "frame 2: the stream ended inside the frame");
+  CHECK(count_lines(read_text(d + "/cut/trajectory.txt"), '#') == 2);
+  CHECK(exists(d + "/cut/depth/000001.png"));
+  CHECK(!exists(d + "/cut/depth/000002.png"));
+  CHECK(ply_points(d + "/cut/points.ply") > 0);
+  check_error(run_stdin("cut_header", two + "P6 80 4"), 1, "frame 2: the stream ended inside a PNM header");
+  check_error(run_stdin("empty", ""), 1, "no frames on standard input");
+  check_error(run_stdin("png", read_text(golden("tiny-dpt") + "/frames/frame_000.png")), 1, "P6 or P5 expected");
+  check_error(run_stdin("ascii", "P3 80 48 255\n1 2 3"), 1, "P6 or P5 expected");
+  check_error(run_stdin("maxval0", "P6 80 48 0\n"), 1, "bad PNM header");
+  check_error(run_stdin("maxval", "P6 80 48 65536\n"), 1, "bad PNM header");
+  check_error(run_stdin("zero", "P6 0 48 255\n"), 1, "bad PNM header");
+  check_error(run_stdin("huge", "P6 16385 16 255\n"), 1, "image too large");
+  check_error(run_stdin("huge2", "P6 12000 12000 255\n"), 1, "image too large");
+  check_error(run_stdin("long", "P6 99999999999 48 255\n"), 1, "number too large");
+  check_error(run_stdin("nospace", "P6 80 48 255x"), 1, "whitespace expected");
+  check_error(run_stdin("letters", "P6 80 abc 255\n"), 1, "a number expected");
+  // A frame of another size later in the stream: the input size is fixed by the first.
+  mut3r::ImageU8 square;
+  square.width = square.height = 64;
+  square.rgb.assign(64 * 64 * 3, 100);
+  check_error(run_stdin("size", two + pnm(square)), 1, "stdin:2");
+  // Raw RGB24: cut inside the second frame.
+  const std::string raw0(reinterpret_cast<const char*>(frames[0].rgb.data()), frames[0].rgb.size());
+  check_error(run_stdin("raw_cut", raw0 + raw0.substr(0, 100), {"--raw", "80x48"}), 1, "frame 1: the stream ended");
+  CHECK(count_lines(read_text(d + "/raw_cut/trajectory.txt"), '#') == 1);
+  check_error(run_stdin("raw_empty", "", {"--raw", "80x48"}), 1, "no frames on standard input");
+  // Usage errors.
+  check_error(run_edge({"-m", model, "-o", d + "/u", "--raw", "80x48", golden("tiny-dpt") + "/frames"}, d), 2,
+              "--raw is for frames on standard input");
+  check_error(run_edge({"-m", model, "-o", d + "/u", "-", golden("tiny-dpt") + "/frames"}, d), 2,
+              "must be the only FRAME");
+  check_error(run_edge({"-m", model, "-o", d + "/u", "--raw", "0x48", "-"}, d), 2, "bad --raw");
+  check_error(run_edge({"-m", model, "-o", d + "/u", "--raw", "20000x20000", "-"}, d), 2, "bad --raw");
+}
+
+TEST_CASE("cli: SIGINT stops a stream after the frame in progress, its outputs complete") {
+  const std::string model = gguf("tiny-dpt");
+  REQUIRE_MESSAGE(exists(model), "run convert_golden_models first");
+  const std::string d = fresh_dir("stdin_sigint");
+  const std::vector<mut3r::ImageU8> frames = golden_frames("tiny-dpt");
+  int fds[2];
+  REQUIRE(pipe(fds) == 0);
+  std::vector<std::string> argv_s = {MUT3R_EDGE_EXE, "-m", model, "-o", d + "/out", "--threads", "2", "-"};
+  std::vector<char*> argv;
+  for (auto& a : argv_s) argv.push_back(&a[0]);
+  argv.push_back(nullptr);
+  posix_spawn_file_actions_t fa;
+  posix_spawn_file_actions_init(&fa);
+  posix_spawn_file_actions_adddup2(&fa, fds[0], 0);
+  posix_spawn_file_actions_addclose(&fa, fds[1]);
+  posix_spawn_file_actions_addopen(&fa, 2, (d + "/stderr.txt").c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  pid_t pid = 0;
+  REQUIRE(posix_spawn(&pid, argv[0], &fa, nullptr, argv.data(), environ) == 0);
+  posix_spawn_file_actions_destroy(&fa);
+  close(fds[0]);
+  // Two frames, then the stream stays open: the program waits for the third.
+  const std::string two = pnm(frames[0]) + pnm(frames[1]);
+  REQUIRE(write(fds[1], two.data(), two.size()) == ssize_t(two.size()));
+  // trajectory.txt is flushed per frame: wait (at most a minute) for the two poses.
+  for (int i = 0; i < 1200 && count_lines(read_text(d + "/out/trajectory.txt"), '#') < 2; i++) usleep(50000);
+  REQUIRE(count_lines(read_text(d + "/out/trajectory.txt"), '#') == 2);
+  REQUIRE(kill(pid, SIGINT) == 0);
+  int status = 0;
+  while (waitpid(pid, &status, 0) < 0 && errno == EINTR) {
+  }
+  close(fds[1]);
+  const std::string err = read_text(d + "/stderr.txt");
+  INFO(err);
+  REQUIRE(WIFEXITED(status));
+  CHECK(WEXITSTATUS(status) == 128 + SIGINT);
+  CHECK(err.find("stopped by signal 2 after 2 frames") != std::string::npos);
+  CHECK(ply_points(d + "/out/points.ply") > 0);
+  CHECK(exists(d + "/out/depth/000001.png"));
+  CHECK(!exists(d + "/out/depth/000002.png"));
+}
+
+TEST_CASE("cli: a closed stderr (progress piped into a reader that quit) does not stop the run") {
+  const std::string model = gguf("tiny-dpt");
+  REQUIRE_MESSAGE(exists(model), "run convert_golden_models first");
+  const std::string d = fresh_dir("closed_stderr");
+  int fds[2];
+  REQUIRE(pipe(fds) == 0);
+  close(fds[0]);  // nobody reads: every write to stderr raises SIGPIPE
+  std::vector<std::string> argv_s = {MUT3R_EDGE_EXE, "-m", model, "-o", d + "/out", golden("tiny-dpt") + "/frames"};
+  std::vector<char*> argv;
+  for (auto& a : argv_s) argv.push_back(&a[0]);
+  argv.push_back(nullptr);
+  posix_spawn_file_actions_t fa;
+  posix_spawn_file_actions_init(&fa);
+  posix_spawn_file_actions_adddup2(&fa, fds[1], 2);
+  pid_t pid = 0;
+  REQUIRE(posix_spawn(&pid, argv[0], &fa, nullptr, argv.data(), environ) == 0);
+  posix_spawn_file_actions_destroy(&fa);
+  close(fds[1]);
+  int status = 0;
+  while (waitpid(pid, &status, 0) < 0 && errno == EINTR) {
+  }
+  CHECK(WIFEXITED(status));
+  CHECK(WEXITSTATUS(status) == 0);
+  CHECK(count_lines(read_text(d + "/out/trajectory.txt"), '#') == 6);
+  CHECK(ply_points(d + "/out/points.ply") > 0);
 }

@@ -7,5 +7,5 @@ target_link_libraries(mut3r_convert PRIVATE mut3r_pth)
 mut3r_warnings(mut3r_convert)
 
 if(MUT3R_INSTALL)
-  install(TARGETS mut3r_edge mut3r_convert RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+  install(TARGETS mut3r_edge mut3r_convert RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR} COMPONENT apps)
 endif()

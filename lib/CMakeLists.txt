@@ -29,22 +29,25 @@ target_include_directories(mut3r_pth PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(mut3r_pth PUBLIC mut3r)
 mut3r_warnings(mut3r_pth)
 
-# Installed: the two static libraries (libmut3r.a needs libmut3r_kernels.a), the public
-# headers, a CMake package (find_package(mut3r) -> mut3r::mut3r) and a pkg-config file.
+# Installed (component "lib"; the apps are component "apps"): the two static libraries
+# (libmut3r.a needs libmut3r_kernels.a), the public headers, a CMake package
+# (find_package(mut3r) -> mut3r::mut3r) and a pkg-config file.
 if(MUT3R_INSTALL)
   include(CMakePackageConfigHelpers)
   set_target_properties(mut3r_kernels PROPERTIES EXPORT_NAME kernels)
   install(TARGETS mut3r mut3r_kernels EXPORT mut3rTargets
-          ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR})
-  install(DIRECTORY mut3r/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/mut3r FILES_MATCHING PATTERN "*.h")
+          ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} COMPONENT lib)
+  install(DIRECTORY mut3r/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/mut3r COMPONENT lib
+          FILES_MATCHING PATTERN "*.h")
   set(_cmake_dir ${CMAKE_INSTALL_LIBDIR}/cmake/mut3r)
-  install(EXPORT mut3rTargets NAMESPACE mut3r:: DESTINATION ${_cmake_dir})
+  install(EXPORT mut3rTargets NAMESPACE mut3r:: DESTINATION ${_cmake_dir} COMPONENT lib)
   configure_package_config_file(mut3rConfig.cmake.in ${CMAKE_CURRENT_BINARY_DIR}/mut3rConfig.cmake
                                 INSTALL_DESTINATION ${_cmake_dir})
   write_basic_package_version_file(${CMAKE_CURRENT_BINARY_DIR}/mut3rConfigVersion.cmake
                                    COMPATIBILITY SameMinorVersion)
   install(FILES ${CMAKE_CURRENT_BINARY_DIR}/mut3rConfig.cmake
-                ${CMAKE_CURRENT_BINARY_DIR}/mut3rConfigVersion.cmake DESTINATION ${_cmake_dir})
+                ${CMAKE_CURRENT_BINARY_DIR}/mut3rConfigVersion.cmake DESTINATION ${_cmake_dir}
+          COMPONENT lib)
   # pkg-config: paths relative to the file itself (relocatable, any --prefix at install time);
   # the link line a C program needs for these C++ static libraries.
   file(RELATIVE_PATH MUT3R_PC_INCLUDEDIR /p/${CMAKE_INSTALL_LIBDIR}/pkgconfig
@@ -54,5 +57,6 @@ if(MUT3R_INSTALL)
     set(MUT3R_PC_LIBS "${OpenMP_CXX_FLAGS} ${MUT3R_PC_LIBS}")
   endif()
   configure_file(mut3r.pc.in ${CMAKE_CURRENT_BINARY_DIR}/mut3r.pc @ONLY)
-  install(FILES ${CMAKE_CURRENT_BINARY_DIR}/mut3r.pc DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig)
+  install(FILES ${CMAKE_CURRENT_BINARY_DIR}/mut3r.pc DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig
+          COMPONENT lib)
 endif()

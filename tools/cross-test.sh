@@ -5,7 +5,8 @@
 # (cortex-a57: neon), armv7 on cortex-a15 (NEON + VFPv4). Under qemu only the tests the
 # kernels decide run: test_kernels (every variant inside), test_golden, test_gating and
 # test_quantized (the f16 and Q8_0 conversions through the engine), each once per variant, and
-# once per architecture test_bad_input (corrupt model files; 32-bit sizes on armv7). The x86-64
+# once per architecture test_bad_input (corrupt model files; 32-bit sizes on armv7) and the
+# installed library's package, with tests/consumer cross-built against it and run. The x86-64
 # build's test_kernels and test_quantized also run under qemu-x86_64 -cpu Haswell, for the
 # int8 path of CPUs without VNNI.
 #
@@ -148,6 +149,18 @@ cross() {
   # Corrupt model files once per architecture (32-bit size_t on armv7), not per variant.
   stamp "$dir: qemu cpu ${1%%:*}, corrupt model files"
   QEMU_CPU="${1%%:*}" ctest --test-dir "$dir" -R '^test_bad_input$' -FS golden_gguf --output-on-failure
+  # The installed library (component lib) as a cross-compiled application finds it: the
+  # consumer of tests/consumer built with the same toolchain, run on the golden model.
+  stamp "$dir: installed library, tests/consumer built against it"
+  rm -rf "$dir/install" "$dir/consumer"
+  cmake --install "$dir" --prefix "$ROOT/$dir/install" --component lib >/dev/null
+  cmake -S tests/consumer -B "$dir/consumer" -DCMAKE_TOOLCHAIN_FILE="$ROOT/toolchains/$toolchain.cmake" \
+        -DCMAKE_PREFIX_PATH="$ROOT/$dir/install" -DCMAKE_BUILD_TYPE=Release >/dev/null
+  cmake --build "$dir/consumer" -j"$JOBS" >/dev/null
+  QEMU_CPU="${1%%:*}" "$qemu" -L "$sysroot" "$dir/consumer/golden_run_c" "$dir/tests/out/tiny-dpt.gguf" \
+    tests/data/golden/tiny-dpt 80 48 6
+  QEMU_CPU="${1%%:*}" "$qemu" -L "$sysroot" "$dir/consumer/golden_run_cpp" "$dir/tests/out/tiny-dpt.gguf" \
+    tests/data/golden/tiny-dpt
 }
 
 if want aarch64; then

@@ -81,17 +81,32 @@ struct Run {
   std::string out, err;  // stdout, stderr
 };
 
-// Runs mut3r_edge with `args` (no shell), capturing stdout and stderr; standard input from the
-// file stdin_path if given.
-Run run_edge(const std::vector<std::string>& args, const std::string& log_dir,
-             const std::string& stdin_path = "") {
-  const std::string out_path = log_dir + "/stdout.txt", err_path = log_dir + "/stderr.txt";
+// Starts mut3r_edge with `args` (no shell) and the file actions fa (destroyed here); returns
+// posix_spawn's error code, the process id in *pid.
+int spawn_edge(const std::vector<std::string>& args, posix_spawn_file_actions_t* fa, pid_t* pid) {
   std::vector<std::string> argv_s = {MUT3R_EDGE_EXE};
   argv_s.insert(argv_s.end(), args.begin(), args.end());
   std::vector<char*> argv;
   for (auto& s : argv_s) argv.push_back(&s[0]);
   argv.push_back(nullptr);
+  const int rc = posix_spawn(pid, argv[0], fa, nullptr, argv.data(), environ);
+  posix_spawn_file_actions_destroy(fa);
+  return rc;
+}
 
+// waitpid's status of the process, once it has ended.
+int wait_status(pid_t pid) {
+  int status = 0;
+  while (waitpid(pid, &status, 0) < 0 && errno == EINTR) {
+  }
+  return status;
+}
+
+// Runs mut3r_edge with `args`, capturing stdout and stderr; standard input from the file
+// stdin_path if given.
+Run run_edge(const std::vector<std::string>& args, const std::string& log_dir,
+             const std::string& stdin_path = "") {
+  const std::string out_path = log_dir + "/stdout.txt", err_path = log_dir + "/stderr.txt";
   posix_spawn_file_actions_t fa;
   posix_spawn_file_actions_init(&fa);
   posix_spawn_file_actions_addopen(&fa, 1, out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
@@ -99,15 +114,12 @@ Run run_edge(const std::vector<std::string>& args, const std::string& log_dir,
   if (!stdin_path.empty()) posix_spawn_file_actions_addopen(&fa, 0, stdin_path.c_str(), O_RDONLY, 0);
   pid_t pid = 0;
   Run r;
-  int rc = posix_spawn(&pid, argv[0], &fa, nullptr, argv.data(), environ);
-  posix_spawn_file_actions_destroy(&fa);
+  const int rc = spawn_edge(args, &fa, &pid);
   if (rc != 0) {
     r.err = std::string("posix_spawn failed: ") + strerror(rc);
     return r;
   }
-  int status = 0;
-  while (waitpid(pid, &status, 0) < 0 && errno == EINTR) {
-  }
+  const int status = wait_status(pid);
   if (WIFEXITED(status)) {
     r.exited = true;
     r.code = WEXITSTATUS(status);
@@ -947,18 +959,13 @@ TEST_CASE("cli: SIGINT stops a stream after the frame in progress, its outputs c
   const std::vector<mut3r::ImageU8> frames = golden_frames("tiny-dpt");
   int fds[2];
   REQUIRE(pipe(fds) == 0);
-  std::vector<std::string> argv_s = {MUT3R_EDGE_EXE, "-m", model, "-o", d + "/out", "--threads", "2", "-"};
-  std::vector<char*> argv;
-  for (auto& a : argv_s) argv.push_back(&a[0]);
-  argv.push_back(nullptr);
   posix_spawn_file_actions_t fa;
   posix_spawn_file_actions_init(&fa);
   posix_spawn_file_actions_adddup2(&fa, fds[0], 0);
   posix_spawn_file_actions_addclose(&fa, fds[1]);
   posix_spawn_file_actions_addopen(&fa, 2, (d + "/stderr.txt").c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
   pid_t pid = 0;
-  REQUIRE(posix_spawn(&pid, argv[0], &fa, nullptr, argv.data(), environ) == 0);
-  posix_spawn_file_actions_destroy(&fa);
+  REQUIRE(spawn_edge({"-m", model, "-o", d + "/out", "--threads", "2", "-"}, &fa, &pid) == 0);
   close(fds[0]);
   // Two frames, then the stream stays open: the program waits for the third.
   const std::string two = pnm(frames[0]) + pnm(frames[1]);
@@ -967,9 +974,7 @@ TEST_CASE("cli: SIGINT stops a stream after the frame in progress, its outputs c
   for (int i = 0; i < 1200 && count_lines(read_text(d + "/out/trajectory.txt"), '#') < 2; i++) usleep(50000);
   REQUIRE(count_lines(read_text(d + "/out/trajectory.txt"), '#') == 2);
   REQUIRE(kill(pid, SIGINT) == 0);
-  int status = 0;
-  while (waitpid(pid, &status, 0) < 0 && errno == EINTR) {
-  }
+  const int status = wait_status(pid);
   close(fds[1]);
   const std::string err = read_text(d + "/stderr.txt");
   INFO(err);
@@ -988,20 +993,13 @@ TEST_CASE("cli: a closed stderr (progress piped into a reader that quit) does no
   int fds[2];
   REQUIRE(pipe(fds) == 0);
   close(fds[0]);  // nobody reads: every write to stderr raises SIGPIPE
-  std::vector<std::string> argv_s = {MUT3R_EDGE_EXE, "-m", model, "-o", d + "/out", golden("tiny-dpt") + "/frames"};
-  std::vector<char*> argv;
-  for (auto& a : argv_s) argv.push_back(&a[0]);
-  argv.push_back(nullptr);
   posix_spawn_file_actions_t fa;
   posix_spawn_file_actions_init(&fa);
   posix_spawn_file_actions_adddup2(&fa, fds[1], 2);
   pid_t pid = 0;
-  REQUIRE(posix_spawn(&pid, argv[0], &fa, nullptr, argv.data(), environ) == 0);
-  posix_spawn_file_actions_destroy(&fa);
+  REQUIRE(spawn_edge({"-m", model, "-o", d + "/out", golden("tiny-dpt") + "/frames"}, &fa, &pid) == 0);
   close(fds[1]);
-  int status = 0;
-  while (waitpid(pid, &status, 0) < 0 && errno == EINTR) {
-  }
+  const int status = wait_status(pid);
   CHECK(WIFEXITED(status));
   CHECK(WEXITSTATUS(status) == 0);
   CHECK(count_lines(read_text(d + "/out/trajectory.txt"), '#') == 6);

@@ -8,6 +8,7 @@
 #include <new>
 #include <string>
 
+#include "mut3r/image.h"
 #include "mut3r/mut3r.h"
 
 struct mut3r_model {
@@ -16,6 +17,10 @@ struct mut3r_model {
 
 struct mut3r_stream {
   mut3r::Stream stream;
+};
+
+struct mut3r_preprocessor {
+  mut3r::Preprocessor pre;
 };
 
 namespace {
@@ -373,6 +378,60 @@ int mut3r_stream_frames_done(const mut3r_stream* stream, int* frames) {
 void mut3r_stream_free(mut3r_stream* stream) {
   try {
     delete stream;
+  } catch (...) {
+  }
+}
+
+int mut3r_preprocessor_create(int src_width, int src_height, int long_side,
+                              mut3r_preprocessor** out) {
+  return guarded("mut3r_preprocessor_create", [&]() -> int {
+    if (!out) return invalid("mut3r_preprocessor_create: null output pointer");
+    *out = nullptr;
+    mut3r_preprocessor* p = new (std::nothrow) mut3r_preprocessor;
+    if (!p) {
+      set_error("mut3r_preprocessor_create: out of memory");
+      return MUT3R_OUT_OF_MEMORY;
+    }
+    std::string err;
+    mut3r::Status s;
+    try {
+      s = p->pre.plan(src_width, src_height, long_side, &err);
+    } catch (...) {
+      delete p;
+      throw;
+    }
+    if (s != mut3r::Status::ok) {
+      delete p;
+      return report(s, err);
+    }
+    *out = p;
+    return MUT3R_OK;
+  });
+}
+
+int mut3r_preprocessor_output_size(const mut3r_preprocessor* pre, int* width, int* height) {
+  return guarded("mut3r_preprocessor_output_size", [&]() -> int {
+    if (!width || !height) return invalid("mut3r_preprocessor_output_size: null output pointer");
+    *width = *height = 0;
+    if (!pre) return invalid("mut3r_preprocessor_output_size: null preprocessor");
+    *width = pre->pre.out_width();
+    *height = pre->pre.out_height();
+    return MUT3R_OK;
+  });
+}
+
+int mut3r_preprocessor_run(mut3r_preprocessor* pre, const unsigned char* rgb, int width,
+                           int height, float* out_chw) {
+  return guarded("mut3r_preprocessor_run", [&]() -> int {
+    if (!pre) return invalid("mut3r_preprocessor_run: null preprocessor");
+    std::string err;
+    return report(pre->pre.run(rgb, width, height, out_chw, &err), err);
+  });
+}
+
+void mut3r_preprocessor_free(mut3r_preprocessor* pre) {
+  try {
+    delete pre;
   } catch (...) {
   }
 }

@@ -3,15 +3,19 @@
  *   mut3r_model* model = NULL;
  *   if (mut3r_model_load("cut3r.gguf", &model) != MUT3R_OK)
  *     fprintf(stderr, "%s\n", mut3r_last_error());
+ *   mut3r_preprocessor* pre = NULL;              -- 640 x 480 camera frames, long side 512
+ *   mut3r_preprocessor_create(640, 480, 512, &pre);
  *   mut3r_stream_options opt;
  *   mut3r_stream_options_init(&opt);
- *   opt.width = 512; opt.height = 384;
+ *   mut3r_preprocessor_output_size(pre, &opt.width, &opt.height);   -- 512 x 384
  *   mut3r_stream* stream = NULL;
  *   mut3r_stream_create(model, &opt, &stream);   -- plans the arena: the only allocation
  *   mut3r_frame out;
+ *   mut3r_preprocessor_run(pre, rgb, 640, 480, image_chw);
  *   mut3r_stream_step(stream, image_chw, &out);  -- no heap allocation per frame
  *   ...
  *   mut3r_stream_free(stream);
+ *   mut3r_preprocessor_free(pre);
  *   mut3r_model_free(model);
  *
  * Conventions:
@@ -70,6 +74,7 @@ extern "C" {
 
 typedef struct mut3r_model mut3r_model;   /* immutable weights */
 typedef struct mut3r_stream mut3r_stream; /* one recurrent sequence: state + arena */
+typedef struct mut3r_preprocessor mut3r_preprocessor; /* CUT3R's preprocessing, planned */
 
 /* Architecture numbers of a loaded model (see mut3r/model_config.h). */
 typedef struct mut3r_model_config {
@@ -174,6 +179,23 @@ int mut3r_stream_arena_bytes(const mut3r_stream* stream, size_t* bytes);
 /* Frames run since create / reset. */
 int mut3r_stream_frames_done(const mut3r_stream* stream, int* frames);
 void mut3r_stream_free(mut3r_stream* stream);
+
+/* CUT3R's preprocessing of a camera frame (load_images: Pillow's antialiased resize, bit for
+   bit, the centre crop, normalisation to [-1, 1]; mut3r::Preprocessor) for RGB8 frames of
+   src_width x src_height at long side long_side (the model's train_size,
+   mut3r_model_config.train_size, unless told otherwise; 224 is CUT3R's square mode). Its
+   tables and scratch are allocated here; runs allocate nothing. On failure *out = NULL. */
+int mut3r_preprocessor_create(int src_width, int src_height, int long_side,
+                              mut3r_preprocessor** out);
+/* The size of the images it makes: the stream's width and height. */
+int mut3r_preprocessor_output_size(const mut3r_preprocessor* pre, int* width, int* height);
+/* rgb: interleaved RGB8, rows of exactly 3 * width bytes (a padded camera buffer is copied to
+   packed rows first), width x height the planned source size; out_chw: 3 * output width *
+   output height floats, the image mut3r_stream_step takes. Not thread-safe: one
+   preprocessor per thread. */
+int mut3r_preprocessor_run(mut3r_preprocessor* pre, const unsigned char* rgb, int width,
+                           int height, float* out_chw);
+void mut3r_preprocessor_free(mut3r_preprocessor* pre);
 
 #ifdef __cplusplus
 } /* extern "C" */

@@ -163,6 +163,23 @@ done:
   return rc;
 }
 
+int golden_preprocess(const unsigned char* rgb, int src_w, int src_h, int long_side,
+                      float* out_chw, size_t max_floats, int* out_w, int* out_h, char* err,
+                      size_t err_size) {
+  mut3r_preprocessor* pre = NULL;
+  int rc = mut3r_preprocessor_create(src_w, src_h, long_side, &pre);
+  if (rc == MUT3R_OK) rc = mut3r_preprocessor_output_size(pre, out_w, out_h);
+  if (rc == MUT3R_OK && (size_t)*out_w * (size_t)*out_h * 3 > max_floats) {
+    mut3r_preprocessor_free(pre);
+    snprintf(err, err_size, "golden_preprocess: output %dx%d does not fit", *out_w, *out_h);
+    return MUT3R_INVALID_ARGUMENT;
+  }
+  if (rc == MUT3R_OK) rc = mut3r_preprocessor_run(pre, rgb, src_w, src_h, out_chw);
+  snprintf(err, err_size, "%s", rc == MUT3R_OK ? "" : mut3r_last_error());
+  mut3r_preprocessor_free(pre);
+  return rc;
+}
+
 int golden_run_within_tolerance(const golden_run_result* r) {
   return r && r->error[0] == '\0' && r->pose_dev <= GOLDEN_POSE_ABS_TOL &&
          r->c2w_dev <= GOLDEN_POSE_ABS_TOL && r->pts_dev <= GOLDEN_MAP_REL_TOL &&

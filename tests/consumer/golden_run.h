@@ -33,6 +33,13 @@ typedef struct golden_run_result {
 int golden_run(const char* model_path, const char* golden_dir, int width, int height, int frames,
                golden_run_result* result);
 
+/* The C API's preprocessing of one RGB8 frame (src_w x src_h, packed rows) at long_side into
+   out_chw (room for max_floats floats), its size in *out_w x *out_h. Returns the failing call's
+   status code, its message in err (err_size bytes). */
+int golden_preprocess(const unsigned char* rgb, int src_w, int src_h, int long_side,
+                      float* out_chw, size_t max_floats, int* out_w, int* out_h, char* err,
+                      size_t err_size);
+
 /* 1 if every deviation of a successful run is within the golden tolerances. */
 int golden_run_within_tolerance(const golden_run_result* result);
 

@@ -1,5 +1,9 @@
 cmake_minimum_required(VERSION 3.16)
-project(mut3r VERSION 0.1.0 LANGUAGES C CXX)
+# The version is written once, in lib/mut3r/version.h (the libraries report it at run time).
+file(STRINGS ${CMAKE_CURRENT_SOURCE_DIR}/lib/mut3r/version.h _mut3r_version
+     REGEX "^#define MUT3R_VERSION_STRING \"[0-9]+\\.[0-9]+\\.[0-9]+\"$")
+string(REGEX REPLACE ".*\"(.*)\".*" "\\1" _mut3r_version "${_mut3r_version}")
+project(mut3r VERSION ${_mut3r_version} LANGUAGES C CXX)
 
 set(CMAKE_CXX_STANDARD 17)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)

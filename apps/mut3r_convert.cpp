@@ -48,6 +48,7 @@ void usage(std::FILE* f) {
                "                   %s\n"
                "                   --keep none keeps nothing back. May be repeated.\n"
                "  -h, --help       this text\n"
+               "  --version        the version\n"
                "\n"
                "Exit status: 0 success, 1 conversion error, 2 usage error.\n",
                presets.c_str(), keep.c_str());
@@ -84,6 +85,10 @@ int main(int argc, char** argv) {
     const char* a = argv[i];
     if (!std::strcmp(a, "-h") || !std::strcmp(a, "--help")) {
       usage(stdout);
+      return 0;
+    }
+    if (!std::strcmp(a, "--version")) {
+      std::printf("mut3r_convert %s\n", mut3r::version());
       return 0;
     }
     // --opt VALUE or --opt=VALUE.

@@ -104,6 +104,7 @@ void print_usage(FILE* f) {
           "                      REF = MODEL and --attention bf16 shows what bf16 costs.\n"
           "  -q, --quiet         print nothing but errors\n"
           "  -h, --help          show this help and exit\n"
+          "  --version           show the version and the kernel variants, and exit\n"
           "\n"
           "outputs in OUTDIR (the --outputs name that writes each in brackets):\n"
           "  points.ply          world point cloud of all frames (binary PLY, xyz float + rgb):\n"
@@ -223,6 +224,7 @@ struct Options {
   std::string compare;  // reference model, or empty
   bool quiet = false;
   bool help = false;
+  bool version = false;
   std::vector<std::string> inputs;
 };
 
@@ -261,6 +263,9 @@ Options parse_args(int argc, char** argv) {
     if (name == "-h" || name == "--help") {
       no_value();
       o.help = true;
+    } else if (name == "--version") {
+      no_value();
+      o.version = true;
     } else if (name == "-m" || name == "--model") {
       o.model = value();
       if (o.model.empty()) usage_error("option " + name + ": empty model path");
@@ -370,7 +375,7 @@ Options parse_args(int argc, char** argv) {
       usage_error("unknown option '" + a + "' (see --help)");
     }
   }
-  if (o.help) return o;
+  if (o.help || o.version) return o;
   if (o.no_gate && o.gate_opts)
     usage_error("--no-gate cannot be combined with --beta, --tau, --gates or --gate-* options");
   // An output asked for by name must write something.
@@ -924,6 +929,11 @@ int main(int argc, char** argv) {
     Options o = parse_args(argc, argv);
     if (o.help) {
       print_usage(stdout);
+      return kExitOk;
+    }
+    if (o.version) {
+      printf("%s %s\nkernels: %s (variants in this build for this CPU: %s)\n", kProg, mut3r::version(),
+             mut3r::kernels::isa_name(), mut3r::kernels::isa_supported());
       return kExitOk;
     }
     return run(o);

@@ -178,6 +178,8 @@ const char* mut3r_status_string(int status) {
 
 const char* mut3r_last_error(void) { return t_err; }
 
+const char* mut3r_version(void) { return mut3r::version(); }
+
 int mut3r_model_load(const char* path, mut3r_model** out) {
   return guarded("mut3r_model_load", [&]() -> int {
     if (!out) return invalid("mut3r_model_load: null output pointer");

@@ -2,6 +2,8 @@
 
 namespace mut3r {
 
+const char* version() { return MUT3R_VERSION_STRING; }
+
 const char* status_name(Status s) {
   switch (s) {
     case Status::ok: return "ok";

@@ -71,6 +71,7 @@ set_tests_properties(test_bad_input PROPERTIES FIXTURES_REQUIRED golden_gguf)
 # The C API from C (consumer/golden_run.c as strict C99, mut3r_c.h as C89).
 mut3r_test(test_c_api test_c_api.cpp consumer/golden_run.c consumer/c89_header.c)
 target_include_directories(test_c_api PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+target_compile_definitions(test_c_api PRIVATE MUT3R_PROJECT_VERSION="${PROJECT_VERSION}")
 set_target_properties(test_c_api PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
 set_source_files_properties(consumer/golden_run.c PROPERTIES
   COMPILE_OPTIONS "-Wall;-Wextra;-pedantic-errors;-Werror")

@@ -9,6 +9,7 @@
 
 #include "mut3r/image.h"
 #include "mut3r/io.h"
+#include "mut3r/status.h"
 
 #include "consumer/golden_run.h"
 #include "mut3r/mut3r_c.h"
@@ -102,6 +103,17 @@ TEST_CASE("C API: the preprocessor's bad arguments are status codes") {
   CHECK(mut3r_preprocessor_run(nullptr, rgb.data(), 640, 480, chw.data()) == MUT3R_INVALID_ARGUMENT);
   mut3r_preprocessor_free(pre);
   mut3r_preprocessor_free(nullptr);
+}
+
+TEST_CASE("the version: one string in the header, the library, the C API and CMake's project") {
+  // CMakeLists.txt parses mut3r/version.h: a malformed line there would leave PROJECT_VERSION
+  // empty or stale.
+  CHECK(std::string(MUT3R_PROJECT_VERSION) == MUT3R_VERSION_STRING);
+  CHECK(std::string(mut3r_version()) == MUT3R_VERSION_STRING);
+  CHECK(std::string(mut3r::version()) == MUT3R_VERSION_STRING);
+  CHECK(std::to_string(MUT3R_VERSION_MAJOR) + "." + std::to_string(MUT3R_VERSION_MINOR) + "." +
+            std::to_string(MUT3R_VERSION_PATCH) ==
+        MUT3R_VERSION_STRING);
 }
 
 TEST_CASE("mut3r_c.h compiles as C89") { CHECK(mut3r_c89_header_status() == MUT3R_OK); }

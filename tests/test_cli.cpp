@@ -21,6 +21,7 @@
 
 #include "mut3r/image.h"
 #include "mut3r/io.h"
+#include "mut3r/status.h"
 
 #include "test_stb.h"
 
@@ -1004,4 +1005,27 @@ TEST_CASE("cli: a closed stderr (progress piped into a reader that quit) does no
   CHECK(WEXITSTATUS(status) == 0);
   CHECK(count_lines(read_text(d + "/out/trajectory.txt"), '#') == 6);
   CHECK(ply_points(d + "/out/points.ply") > 0);
+}
+
+TEST_CASE("cli: --version of both programs") {
+  const std::string d = fresh_dir("version");
+  const Run r = run_edge({"--version"}, d);
+  INFO(describe(r));
+  CHECK(r.code == 0);
+  CHECK(r.out.find(std::string("mut3r_edge ") + MUT3R_VERSION_STRING + "\nkernels: ") == 0);
+  CHECK(r.err.empty());
+  check_error(run_edge({"--version=1"}, d), 2, "--version");
+  // mut3r_convert (run_edge runs mut3r_edge only).
+  posix_spawn_file_actions_t fa;
+  posix_spawn_file_actions_init(&fa);
+  posix_spawn_file_actions_addopen(&fa, 1, (d + "/convert.txt").c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  std::string exe = MUT3R_CONVERT_EXE, arg = "--version";
+  char* argv[] = {&exe[0], &arg[0], nullptr};
+  pid_t pid = 0;
+  REQUIRE(posix_spawn(&pid, argv[0], &fa, nullptr, argv, environ) == 0);
+  posix_spawn_file_actions_destroy(&fa);
+  const int status = wait_status(pid);
+  CHECK(WIFEXITED(status));
+  CHECK(WEXITSTATUS(status) == 0);
+  CHECK(read_text(d + "/convert.txt") == std::string("mut3r_convert ") + MUT3R_VERSION_STRING + "\n");
 }

@@ -29,12 +29,15 @@
  *    model or not) may be stepped at once from different threads, each with its own
  *    thread count (mut3r_stream_options.threads).
  *
- * The header is plain C (C89 declarations plus <stddef.h>); it compiles as C and as C++.
+ * The header is plain C (C89 declarations plus <stddef.h> and mut3r/version.h); it compiles
+ * as C and as C++.
  */
 #ifndef MUT3R_MUT3R_C_H
 #define MUT3R_MUT3R_C_H
 
 #include <stddef.h>
+
+#include "mut3r/version.h"
 
 #ifdef __cplusplus
 extern "C" {
@@ -137,6 +140,9 @@ typedef struct mut3r_frame {
   int gated;                        /* 1 if this frame was gated */
   int frame_index;                  /* 0 for the first frame after create / reset */
 } mut3r_frame;
+
+/* The library's version as built ("0.1.0"; MUT3R_VERSION_STRING of mut3r/version.h). */
+const char* mut3r_version(void);
 
 /* Human-readable name of a status code ("ok", "I/O error", ...); never NULL. */
 const char* mut3r_status_string(int status);

@@ -1,6 +1,8 @@
 // Status codes shared by the C++ and C APIs. No exceptions cross the API.
 #pragma once
 
+#include "mut3r/version.h"
+
 namespace mut3r {
 
 enum class Status : int {
@@ -14,5 +16,9 @@ enum class Status : int {
 };
 
 const char* status_name(Status s);
+
+// The library's version, as built ("0.1.0"): MUT3R_VERSION_STRING of the mut3r/version.h it
+// was compiled with (an application can compare it with the header it sees).
+const char* version();
 
 }  // namespace mut3r

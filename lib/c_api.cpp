@@ -144,27 +144,28 @@ int check_options(const mut3r_stream_options* opt) {
   return MUT3R_OK;
 }
 
-// Allocates a model handle and fills it with load(&model, &err); *out stays null on failure.
-template <class Load>
-int new_model(const char* fn, mut3r_model** out, Load load) {
-  mut3r_model* m = new (std::nothrow) mut3r_model;
-  if (!m) {
+// Allocates a handle of type H (mut3r_model, mut3r_stream, mut3r_preprocessor) and fills it
+// with init(handle, &err); *out is set only on success (the caller has nulled it).
+template <class H, class Init>
+int new_handle(const char* fn, H** out, Init init) {
+  H* h = new (std::nothrow) H;
+  if (!h) {
     snprintf(t_err, kErrMax, "%s: out of memory", fn);  // no allocation here
     return MUT3R_OUT_OF_MEMORY;
   }
   std::string err;
   mut3r::Status s;
   try {
-    s = load(&m->model, &err);
+    s = init(h, &err);
   } catch (...) {
-    delete m;
+    delete h;
     throw;
   }
   if (s != mut3r::Status::ok) {
-    delete m;
+    delete h;
     return report(s, err);
   }
-  *out = m;
+  *out = h;
   return MUT3R_OK;
 }
 }  // namespace
@@ -185,8 +186,8 @@ int mut3r_model_load(const char* path, mut3r_model** out) {
     if (!out) return invalid("mut3r_model_load: null output pointer");
     *out = nullptr;
     if (!path) return invalid("mut3r_model_load: null path");
-    return new_model("mut3r_model_load", out, [&](mut3r::Model* model, std::string* err) {
-      return model->load(path, err);
+    return new_handle("mut3r_model_load", out, [&](mut3r_model* m, std::string* err) {
+      return m->model.load(path, err);
     });
   });
 }
@@ -198,8 +199,8 @@ int mut3r_model_load_with(const char* path, int storage, mut3r_model** out) {
     if (!path) return invalid("mut3r_model_load_with: null path");
     if (storage != MUT3R_WEIGHTS_MAP && storage != MUT3R_WEIGHTS_READ)
       return invalid("mut3r_model_load_with: storage must be MUT3R_WEIGHTS_MAP or MUT3R_WEIGHTS_READ");
-    return new_model("mut3r_model_load_with", out, [&](mut3r::Model* model, std::string* err) {
-      return model->load(path, static_cast<mut3r::WeightStorage>(storage), err);
+    return new_handle("mut3r_model_load_with", out, [&](mut3r_model* m, std::string* err) {
+      return m->model.load(path, static_cast<mut3r::WeightStorage>(storage), err);
     });
   });
 }
@@ -210,8 +211,8 @@ int mut3r_model_load_memory(const void* data, size_t size, mut3r_model** out) {
     *out = nullptr;
     if (!data) return invalid("mut3r_model_load_memory: null data");
     if (size == 0) return invalid("mut3r_model_load_memory: empty buffer");
-    return new_model("mut3r_model_load_memory", out, [&](mut3r::Model* model, std::string* err) {
-      return model->load_memory(data, size, err);
+    return new_handle("mut3r_model_load_memory", out, [&](mut3r_model* m, std::string* err) {
+      return m->model.load_memory(data, size, err);
     });
   });
 }
@@ -297,26 +298,10 @@ int mut3r_stream_create(const mut3r_model* model, const mut3r_stream_options* op
     if (!model->model.loaded()) return invalid("mut3r_stream_create: model not loaded");
     int rc = check_options(opt);
     if (rc != MUT3R_OK) return rc;
-    mut3r_stream* st = new (std::nothrow) mut3r_stream;
-    if (!st) {
-      set_error("mut3r_stream_create: out of memory");
-      return MUT3R_OUT_OF_MEMORY;
-    }
     const mut3r::StreamOptions so = to_options(*opt);
-    std::string err;
-    mut3r::Status s;
-    try {
-      s = st->stream.create(model->model, so, &err);
-    } catch (...) {
-      delete st;
-      throw;
-    }
-    if (s != mut3r::Status::ok) {
-      delete st;
-      return report(s, err);
-    }
-    *out = st;
-    return MUT3R_OK;
+    return new_handle("mut3r_stream_create", out, [&](mut3r_stream* st, std::string* err) {
+      return st->stream.create(model->model, so, err);
+    });
   });
 }
 
@@ -389,25 +374,9 @@ int mut3r_preprocessor_create(int src_width, int src_height, int long_side,
   return guarded("mut3r_preprocessor_create", [&]() -> int {
     if (!out) return invalid("mut3r_preprocessor_create: null output pointer");
     *out = nullptr;
-    mut3r_preprocessor* p = new (std::nothrow) mut3r_preprocessor;
-    if (!p) {
-      set_error("mut3r_preprocessor_create: out of memory");
-      return MUT3R_OUT_OF_MEMORY;
-    }
-    std::string err;
-    mut3r::Status s;
-    try {
-      s = p->pre.plan(src_width, src_height, long_side, &err);
-    } catch (...) {
-      delete p;
-      throw;
-    }
-    if (s != mut3r::Status::ok) {
-      delete p;
-      return report(s, err);
-    }
-    *out = p;
-    return MUT3R_OK;
+    return new_handle("mut3r_preprocessor_create", out, [&](mut3r_preprocessor* p, std::string* err) {
+      return p->pre.plan(src_width, src_height, long_side, err);
+    });
   });
 }
 

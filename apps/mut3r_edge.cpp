@@ -17,6 +17,7 @@
 #include <cstring>
 #include <exception>
 #include <new>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -279,9 +280,7 @@ Options parse_args(int argc, char** argv) {
       o.has_size = true;
     } else if (name == "--raw") {
       std::string v = value();
-      if (!parse_size(v, &o.raw_w, &o.raw_h) || o.raw_w > mut3r::kMaxImageSide ||
-          o.raw_h > mut3r::kMaxImageSide ||
-          int64_t(o.raw_w) * o.raw_h > mut3r::kMaxImagePixels)
+      if (!parse_size(v, &o.raw_w, &o.raw_h) || !mut3r::image_size_ok(o.raw_w, o.raw_h))
         usage_error("bad --raw '" + v + "': expected WxH, the size of the RGB24 frames on "
                     "standard input, e.g. 640x480");
     } else if (name == "--long-side") {
@@ -576,7 +575,8 @@ int run(const Options& o) {
   std::vector<Frame> frames;
   if (!from_stdin) frames = list_frames(o.inputs);
   const int n_frames = from_stdin ? -1 : int(frames.size());  // -1: a stream, count unknown
-  StdinFrames stdin_frames(0, o.raw_w, o.raw_h, &g_stop_signal);
+  std::optional<StdinFrames> stdin_frames;  // its buffer only for a stream
+  if (from_stdin) stdin_frames.emplace(0, o.raw_w, o.raw_h, &g_stop_signal);
   install_stop_handlers();
 
   mut3r::Model model;
@@ -624,7 +624,7 @@ int run(const Options& o) {
     }
     frame_name = "stdin:" + std::to_string(t);
     std::string why;
-    switch (stdin_frames.next(&img, &why)) {
+    switch (stdin_frames->next(&img, &why)) {
       case StdinFrames::Result::frame: return true;
       case StdinFrames::Result::end:
       case StdinFrames::Result::stopped: return false;
@@ -744,7 +744,7 @@ int run(const Options& o) {
                       std::make_pair(sel.motion && (gated || o.npy), "motion")})
       if (item.first) list += std::string(list.empty() ? "" : ",") + item.second;
     const std::string what =
-        from_stdin ? std::string("frames from standard input (") + stdin_frames.format() + ")"
+        from_stdin ? std::string("frames from standard input (") + stdin_frames->format() + ")"
                    : std::to_string(n_frames) + (n_frames == 1 ? " frame" : " frames");
     fprintf(stderr, "%s: %s at %dx%d (long side %d), model %s, gating %s, outputs %s\n", kProg,
             what.c_str(), W, H, long_side, o.model.c_str(), g.c_str(),

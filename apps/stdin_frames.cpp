@@ -62,7 +62,7 @@ StdinFrames::Got StdinFrames::bytes(uint8_t* dst, size_t n) {
 }
 
 StdinFrames::Result StdinFrames::fail(std::string* err, const std::string& what) {
-  *err = "standard input, frame " + std::to_string(index_) + ": " + what;
+  *err = "frame stdin:" + std::to_string(index_) + ": " + what;  // mut3r_edge's frame name
   return Result::error;
 }
 
@@ -116,11 +116,7 @@ StdinFrames::Result StdinFrames::pnm_header(int* w, int* h, int* channels, int* 
   if (v[0] < 1 || v[1] < 1 || v[2] < 1 || v[2] > 65535)
     return fail(err, "bad PNM header (" + std::to_string(v[0]) + "x" + std::to_string(v[1]) +
                          ", maxval " + std::to_string(v[2]) + ")");
-  if (v[0] > mut3r::kMaxImageSide || v[1] > mut3r::kMaxImageSide ||
-      v[0] * v[1] > mut3r::kMaxImagePixels)
-    return fail(err, "image too large (" + std::to_string(v[0]) + "x" + std::to_string(v[1]) +
-                         "; limits " + std::to_string(mut3r::kMaxImageSide) + " px per side, " +
-                         std::to_string(mut3r::kMaxImagePixels / 1000000) + " Mpixel)");
+  if (!mut3r::image_size_ok(v[0], v[1])) return fail(err, mut3r::image_size_limit_message(v[0], v[1]));
   *w = int(v[0]);
   *h = int(v[1]);
   *maxval = int(v[2]);

@@ -540,16 +540,6 @@ bool header_dims(const uint8_t* p, size_t n, int64_t* w, int64_t* h) {
   return false;
 }
 
-std::string size_limit_message(int64_t w, int64_t h) {
-  return "image too large (" + std::to_string(w) + "x" + std::to_string(h) + "; limits " +
-         std::to_string(kMaxImageSide) + " px per side, " +
-         std::to_string(kMaxImagePixels / 1000000) + " Mpixel)";
-}
-
-bool dims_ok(int64_t w, int64_t h) {
-  return w <= kMaxImageSide && h <= kMaxImageSide && w * h <= kMaxImagePixels;
-}
-
 struct StbFree {
   void operator()(void* p) const { stbi_image_free(p); }
 };
@@ -568,7 +558,7 @@ Status decode_named(const uint8_t* data, size_t size, const std::string& name, I
       return fail(err, Status::format_error,
                   name + ": image has no pixels (" + std::to_string(hw) + "x" +
                       std::to_string(hh) + ")");
-    if (!dims_ok(hw, hh)) return fail(err, Status::format_error, name + ": " + size_limit_message(hw, hh));
+    if (!image_size_ok(hw, hh)) return fail(err, Status::format_error, name + ": " + image_size_limit_message(hw, hh));
   }
   // Our own pass over the container first: the EXIF orientation, and the checks that keep
   // malformed JPEGs away from stb_image (whose header parsing already decodes DHT tables).
@@ -600,7 +590,7 @@ Status decode_named(const uint8_t* data, size_t size, const std::string& name, I
   }
   if (w <= 0 || h <= 0)
     return fail(err, Status::format_error, name + ": image has no pixels");
-  if (!dims_ok(w, h)) return fail(err, Status::format_error, name + ": " + size_limit_message(w, h));
+  if (!image_size_ok(w, h)) return fail(err, Status::format_error, name + ": " + image_size_limit_message(w, h));
 
   int dw = 0, dh = 0, dc = 0;
   const size_t npix = size_t(w) * size_t(h);
@@ -638,6 +628,16 @@ struct FileCloser {
 };
 
 }  // namespace
+
+std::string image_size_limit_message(int64_t w, int64_t h) {
+  return "image too large (" + std::to_string(w) + "x" + std::to_string(h) + "; limits " +
+         std::to_string(kMaxImageSide) + " px per side, " +
+         std::to_string(kMaxImagePixels / 1000000) + " Mpixel)";
+}
+
+bool image_size_ok(int64_t w, int64_t h) {
+  return w <= kMaxImageSide && h <= kMaxImageSide && w * h <= kMaxImagePixels;
+}
 
 // ------------------------------------------------------------------------------------------
 // Decoding.
@@ -760,8 +760,7 @@ Status Preprocessor::plan_resize(int src_w, int src_h, int rw, int rh, ResampleF
 
 Status Preprocessor::plan(int src_w, int src_h, int long_side, std::string* err) {
   planned_ = false;
-  if (src_w <= 0 || src_h <= 0 || src_w > kMaxImageSide || src_h > kMaxImageSide ||
-      int64_t(src_w) * int64_t(src_h) > kMaxImagePixels)
+  if (src_w <= 0 || src_h <= 0 || !image_size_ok(src_w, src_h))
     return fail(err, Status::invalid_argument,
                 "preprocess: source size " + std::to_string(src_w) + "x" +
                     std::to_string(src_h) + " out of range (1.." +

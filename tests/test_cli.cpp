@@ -917,12 +917,12 @@ TEST_CASE("cli: frames from standard input: bad or cut streams end the run with 
   };
   // Cut inside frame 2: frames 0 and 1 are written, points.ply is complete.
   const std::string two = pnm(frames[0]) + pnm(frames[1]);
-  check_error(run_stdin("cut", two + pnm(frames[2]).substr(0, 5000)), 1, "frame 2: the stream ended inside the frame");
+  check_error(run_stdin("cut", two + pnm(frames[2]).substr(0, 5000)), 1, "frame stdin:2: the stream ended inside the frame");
   CHECK(count_lines(read_text(d + "/cut/trajectory.txt"), '#') == 2);
   CHECK(exists(d + "/cut/depth/000001.png"));
   CHECK(!exists(d + "/cut/depth/000002.png"));
   CHECK(ply_points(d + "/cut/points.ply") > 0);
-  check_error(run_stdin("cut_header", two + "P6 80 4"), 1, "frame 2: the stream ended inside a PNM header");
+  check_error(run_stdin("cut_header", two + "P6 80 4"), 1, "frame stdin:2: the stream ended inside a PNM header");
   check_error(run_stdin("empty", ""), 1, "no frames on standard input");
   check_error(run_stdin("png", read_text(golden("tiny-dpt") + "/frames/frame_000.png")), 1, "P6 or P5 expected");
   check_error(run_stdin("ascii", "P3 80 48 255\n1 2 3"), 1, "P6 or P5 expected");
@@ -941,7 +941,7 @@ TEST_CASE("cli: frames from standard input: bad or cut streams end the run with 
   check_error(run_stdin("size", two + pnm(square)), 1, "stdin:2");
   // Raw RGB24: cut inside the second frame.
   const std::string raw0(reinterpret_cast<const char*>(frames[0].rgb.data()), frames[0].rgb.size());
-  check_error(run_stdin("raw_cut", raw0 + raw0.substr(0, 100), {"--raw", "80x48"}), 1, "frame 1: the stream ended");
+  check_error(run_stdin("raw_cut", raw0 + raw0.substr(0, 100), {"--raw", "80x48"}), 1, "frame stdin:1: the stream ended");
   CHECK(count_lines(read_text(d + "/raw_cut/trajectory.txt"), '#') == 1);
   check_error(run_stdin("raw_empty", "", {"--raw", "80x48"}), 1, "no frames on standard input");
   // Usage errors.

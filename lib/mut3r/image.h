@@ -45,6 +45,11 @@ void resize_target(int w1, int h1, int long_side, int* w, int* h, ResampleFilter
 // Limits enforced by the decoder (and by Preprocessor::plan on the source size).
 constexpr int kMaxImageSide = 16384;              // pixels per side
 constexpr int64_t kMaxImagePixels = 100000000;    // width * height
+// Whether a w x h image (w, h >= 0) is within them, and the message for one that is not:
+// "image too large (WxH; limits ...)". The one check of the decoder, the preprocessor and the
+// CLI's frame streams.
+bool image_size_ok(int64_t w, int64_t h);
+std::string image_size_limit_message(int64_t w, int64_t h);
 
 // The preprocessing of preprocess_image() for a fixed source size, with every table and the
 // scratch buffer allocated once in plan(); run() performs no heap allocation (its error

@@ -18,6 +18,7 @@
 
 #include "convert.h"
 #include "gguf.h"
+#include "test_json.h"
 #include "test_util.h"
 #include "mut3r/io.h"
 #include "mut3r/model_config.h"
@@ -25,6 +26,8 @@
 
 using namespace mut3r;
 using test::check_same_config;
+using test::Json;
+using test::load_json;
 
 namespace {
 
@@ -44,124 +47,10 @@ void write_all(const std::string& path, const std::vector<uint8_t>& b) {
   REQUIRE(f.good());
 }
 
-bool exists(const std::string& path) { return access(path.c_str(), F_OK) == 0; }
+using test::exists;
 
 bool contains(const std::string& s, const std::string& sub) {
   return s.find(sub) != std::string::npos;
-}
-
-// --- a small JSON reader for config.json / tensors.json ---
-struct Json {
-  enum Kind { null, boolean, number, string, array, object } kind = null;
-  bool b = false;
-  double num = 0;
-  std::string str;
-  std::vector<Json> arr;
-  std::vector<std::pair<std::string, Json>> obj;
-
-  const Json& operator[](const std::string& k) const {
-    static const Json none;
-    for (const auto& kv : obj)
-      if (kv.first == k) return kv.second;
-    return none;
-  }
-  const Json& operator[](size_t i) const { return arr.at(i); }
-  int64_t i() const { return int64_t(num); }
-};
-
-struct JsonParser {
-  const std::string& s;
-  size_t p = 0;
-  void ws() {
-    while (p < s.size() && std::isspace(static_cast<unsigned char>(s[p]))) ++p;
-  }
-  Json value() {
-    ws();
-    Json j;
-    REQUIRE(p < s.size());
-    const char c = s[p];
-    if (c == '{') {
-      j.kind = Json::object;
-      ++p;
-      ws();
-      if (s[p] == '}') return ++p, j;
-      for (;;) {
-        Json k = value();
-        ws();
-        REQUIRE(s[p] == ':');
-        ++p;
-        j.obj.emplace_back(k.str, value());
-        ws();
-        if (s[p] == ',')
-          ++p;
-        else {
-          REQUIRE(s[p] == '}');
-          ++p;
-          return j;
-        }
-      }
-    }
-    if (c == '[') {
-      j.kind = Json::array;
-      ++p;
-      ws();
-      if (s[p] == ']') return ++p, j;
-      for (;;) {
-        j.arr.push_back(value());
-        ws();
-        if (s[p] == ',')
-          ++p;
-        else {
-          REQUIRE(s[p] == ']');
-          ++p;
-          return j;
-        }
-      }
-    }
-    if (c == '"') {
-      j.kind = Json::string;
-      ++p;
-      while (s[p] != '"') {
-        if (s[p] == '\\') {
-          ++p;
-          const char e = s[p++];
-          j.str += e == 'n' ? '\n' : e == 't' ? '\t' : e;
-        } else {
-          j.str += s[p++];
-        }
-      }
-      ++p;
-      return j;
-    }
-    if (s.compare(p, 4, "true") == 0) {
-      p += 4;
-      j.kind = Json::boolean;
-      j.b = true;
-      return j;
-    }
-    if (s.compare(p, 5, "false") == 0) {
-      p += 5;
-      j.kind = Json::boolean;
-      return j;
-    }
-    if (s.compare(p, 4, "null") == 0) {
-      p += 4;
-      return j;
-    }
-    char* end = nullptr;
-    j.kind = Json::number;
-    j.num = std::strtod(s.c_str() + p, &end);
-    REQUIRE(end != s.c_str() + p);
-    p = size_t(end - s.c_str());
-    return j;
-  }
-};
-
-Json load_json(const std::string& path) {
-  const std::vector<uint8_t> b = read_bytes(path);
-  const std::string s(b.begin(), b.end());
-  JsonParser jp{s};
-  return jp.value();
 }
 
 std::vector<int64_t> shape_of(const Json& a) {

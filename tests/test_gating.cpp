@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "mut3r/mut3r.h"
+#include "test_json.h"
 #include "test_util.h"
 
 namespace {
@@ -27,8 +28,11 @@ struct Frame {
   std::map<std::string, std::vector<float>> taps;
 };
 
-std::vector<Frame> run(const mut3r::Model& model, mut3r::GateOptions gate, int frames = 6) {
-  const std::string dir = test::golden("tiny-dpt");
+// The first `frames` golden frames of `model_name` (all of them: -1) through a stream.
+std::vector<Frame> run(const mut3r::Model& model, mut3r::GateOptions gate, int frames = 6,
+                       const std::string& model_name = "tiny-dpt") {
+  const std::string dir = test::golden(model_name);
+  if (frames < 0) frames = test::golden_frames(model_name);
   const auto img0 = test::load_npy(dir + "/inputs/img_000.npy");
   mut3r::StreamOptions opt;
   opt.height = int(img0.shape[2]);
@@ -70,21 +74,77 @@ bool same_frame(const Frame& a, const Frame& b) {
          same(a.taps.at("state_new"), b.taps.at("state_new")) && same(a.taps.at("mem_new"), b.taps.at("mem_new"));
 }
 
-mut3r::Model& tiny_dpt() {
-  static mut3r::Model m;
+// The f32 conversion of a golden model, loaded once.
+const mut3r::Model& golden_model(const std::string& name) {
+  static std::map<std::string, mut3r::Model> models;
+  mut3r::Model& m = models[name];
   if (!m.loaded()) {
     std::string err;
-    REQUIRE_MESSAGE(m.load(test::out_dir() + "/tiny-dpt.gguf", &err) == mut3r::Status::ok, err);
+    REQUIRE_MESSAGE(m.load(test::out_dir() + "/" + name + ".gguf", &err) == mut3r::Status::ok, err);
   }
   return m;
 }
+const mut3r::Model& tiny_dpt() { return golden_model("tiny-dpt"); }
 
-void check_variant(const std::string& variant, const mut3r::GateOptions& gate) {
-  const std::string dir = test::golden("tiny-dpt") + "/mut3r/" + variant;
-  const auto frames = run(tiny_dpt(), gate);
+// The options a golden variant ran with, from its variant.json. The engine's constants must
+// be the ones it used (eps, std_eps); its aggregated layers are a range.
+mut3r::GateOptions gate_from_variant(const test::Json& v, const mut3r::ModelConfig& cfg) {
+  mut3r::GateOptions g;
+  g.beta = float(v["beta"].num);
+  g.tau = float(v["tau"].num);
+  REQUIRE(v["layers"].arr.size() == 2);  // half-open [l0, l1)
+  g.layer_begin = int(v["layers"][0].i());
+  g.layer_end = int(v["layers"][1].i());
+  const test::Json& agg = v["agg_layers"];
+  REQUIRE(!agg.arr.empty());
+  g.agg_begin = int(agg[0].i());
+  g.agg_end = int(agg.arr.back().i()) + 1;
+  for (size_t i = 0; i < agg.arr.size(); i++)
+    REQUIRE_MESSAGE(agg[i].i() == g.agg_begin + int64_t(i), "agg_layers must be consecutive");
+  g.gate_self = g.gate_state = g.gate_img = false;
+  for (const test::Json& name : v["gates"].arr) {
+    REQUIRE_MESSAGE((name.str == "self" || name.str == "state" || name.str == "img"), name.str);
+    (name.str == "self" ? g.gate_self : name.str == "state" ? g.gate_state : g.gate_img) = true;
+  }
+  const std::string mode = v["mode"].str;
+  REQUIRE_MESSAGE((mode == "two-pass" || mode == "streaming"), mode);
+  g.mode = mode == "streaming" ? mut3r::GateMode::streaming : mut3r::GateMode::two_pass;
+  CHECK(v["eps"].num == 1e-6);
+  CHECK(v["std_eps"].num == 1e-6);
+  CHECK(v["D"].i() == cfg.dec_depth);
+  return g;
+}
+
+void check_same_gate(const mut3r::GateOptions& a, const mut3r::GateOptions& b, int dec_depth) {
+  auto end = [](int e, int dflt) { return e < 0 ? dflt : e; };
+  CHECK(a.enabled == b.enabled);
+  CHECK(a.beta == b.beta);
+  CHECK(a.tau == b.tau);
+  CHECK(a.layer_begin == b.layer_begin);
+  CHECK(end(a.layer_end, dec_depth / 2) == end(b.layer_end, dec_depth / 2));
+  CHECK(a.agg_begin == b.agg_begin);
+  CHECK(end(a.agg_end, dec_depth) == end(b.agg_end, dec_depth));
+  CHECK(a.gate_self == b.gate_self);
+  CHECK(a.gate_state == b.gate_state);
+  CHECK(a.gate_img == b.gate_img);
+  CHECK(a.mode == b.mode);
+}
+
+// Golden variant `variant` of `model_name` (mut3r/<variant>/) on every frame, run with the
+// options of its variant.json; `expected`, if given, must be those options.
+void check_variant(const std::string& model_name, const std::string& variant,
+                   const mut3r::GateOptions* expected = nullptr) {
+  CAPTURE(model_name);
+  CAPTURE(variant);
+  const std::string dir = test::golden(model_name) + "/mut3r/" + variant;
+  const mut3r::Model& model = golden_model(model_name);
+  const test::Json v = test::load_json(dir + "/variant.json");
+  const mut3r::GateOptions gate = gate_from_variant(v, model.config());
+  if (expected) check_same_gate(gate, *expected, model.config().dec_depth);
+  const auto frames = run(model, gate, -1, model_name);
+  CHECK(size_t(v["num_patches"].i()) == frames.at(0).motion.size());
   const bool streaming = gate.mode == mut3r::GateMode::streaming;
-  for (int t = 0; t < 6; t++) {
-    CAPTURE(variant);
+  for (int t = 0; t < int(frames.size()); t++) {
     CAPTURE(t);
     const Frame& f = frames[size_t(t)];
     auto ref = [&](const std::string& key) {
@@ -121,13 +181,14 @@ mut3r::GateOptions ungated() {
 }  // namespace
 
 TEST_CASE("MUT3R golden: default (two-pass, all gates, layers [0, D/2))") {
-  check_variant("default", mut3r::GateOptions());
+  const mut3r::GateOptions g;
+  check_variant("tiny-dpt", "default", &g);
 }
 
 TEST_CASE("MUT3R golden: self gate only") {
   mut3r::GateOptions g;
   g.gate_state = g.gate_img = false;
-  check_variant("self-only", g);
+  check_variant("tiny-dpt", "self-only", &g);
 }
 
 TEST_CASE("MUT3R golden: beta 2, layers 0:2") {
@@ -135,13 +196,27 @@ TEST_CASE("MUT3R golden: beta 2, layers 0:2") {
   g.beta = 2.0f;
   g.layer_begin = 0;
   g.layer_end = 2;
-  check_variant("beta2-layers0-2", g);
+  check_variant("tiny-dpt", "beta2-layers0-2", &g);
 }
 
 TEST_CASE("MUT3R golden: streaming") {
   mut3r::GateOptions g;
   g.mode = mut3r::GateMode::streaming;
-  check_variant("streaming", g);
+  check_variant("tiny-dpt", "streaming", &g);
+}
+
+TEST_CASE("MUT3R golden: every variant of every other golden model") {
+  CHECK(test::subdirectories(test::golden("tiny-dpt") + "/mut3r") ==
+        std::vector<std::string>{"beta2-layers0-2", "default", "self-only", "streaming"});
+  int variants = 0;
+  for (const std::string& m : test::golden_models()) {
+    if (test::shipped_golden_model(m)) continue;
+    for (const std::string& v : test::subdirectories(test::golden(m) + "/mut3r")) {
+      check_variant(m, v);
+      variants++;
+    }
+  }
+  MESSAGE(variants << " variant(s) of golden models beside the shipped two");
 }
 
 TEST_CASE("MUT3R invariants: beta = 0 and g = 0 give plain CUT3R bit for bit") {

@@ -2,6 +2,7 @@
 // every output and the key intermediates.
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <map>
 #include <string>
@@ -88,8 +89,15 @@ void run_golden(const std::string& model_name) {
   const int Cd = cfg.dec_dim, Ce = cfg.enc_dim, n1 = N + 1;
   const size_t HW = size_t(opt.width) * opt.height;
   const bool dpt = cfg.head_type == mut3r::HeadType::dpt;
+  // The intermediates: in both shipped models; a golden model placed beside them may have
+  // its outputs only.
+  const bool inter = test::exists(dir + "/inter");
+  CHECK((inter || !test::shipped_golden_model(model_name)));
+  if (!inter) MESSAGE(model_name << ": no inter/, outputs only");
+  const int frames = test::golden_frames(model_name);
+  int qk_frames = 0, dpt_raw_frames = 0;  // frames with those intermediates (0 and 1; 0)
 
-  for (int t = 0; t < 6; t++) {
+  for (int t = 0; t < frames; t++) {
     const std::string T = test::frame_tag(t);
     CAPTURE(model_name);
     CAPTURE(t);
@@ -111,6 +119,7 @@ void run_golden(const std::string& model_name) {
     test::check_abs("camera_pose", out.camera_pose, ref("out", "camera_pose"), 7, kPoseAbs);
     test::check_abs("camera_c2w", out.camera_c2w, ref("out", "camera_c2w"), 16, kPoseAbs);
 
+    if (!inter) continue;
     // Intermediates.
     auto tap = [&](const std::string& k) -> const std::vector<float>& {
       REQUIRE_MESSAGE(taps.t.count(k), "no tap " << k);
@@ -149,13 +158,17 @@ void run_golden(const std::string& model_name) {
     if (dpt) {
       check_tap("head_in_1", "head_in_1");
       check_tap("head_in_2", "head_in_2");
-      if (t == 0) {
+      if (test::exists(dir + "/inter/" + T + "_dpt_self_raw.npy")) {  // frame 0
+        CHECK(t == 0);
+        dpt_raw_frames++;
         check_tap("dpt_self_raw", "dpt_self_raw");
         check_tap("dpt_cross_raw", "dpt_cross_raw");
         check_tap("dpt_rgb_raw", "dpt_rgb_raw");
       }
     }
-    if (t <= 1) {
+    if (test::exists(dir + "/inter/" + T + "_attn_enc0_self_q.npy")) {  // frames 0 and 1
+      CHECK(t <= 1);
+      qk_frames++;
       // q and k as they enter the attention product, block 0 of each attention kind.
       auto g = [&](const std::string& k) { return test::load_npy(dir + "/inter/" + T + "_attn_" + k + ".npy"); };
       const auto& enc = tap("attn_enc0_self_qkv");
@@ -173,6 +186,10 @@ void run_golden(const std::string& model_name) {
       check_qk("state0 cross k", tap("attn_state0_cross_k"), g("state0_cross_k"), false);
     }
   }
+  if (inter) {
+    CHECK(qk_frames == 2);
+    CHECK(dpt_raw_frames == (dpt ? 1 : 0));
+  }
   // reset() restarts the sequence: frame 0 again gives frame 0's outputs.
   stream.reset();
   const mut3r::NpyArray img = test::load_npy(dir + "/inputs/img_000.npy");
@@ -187,10 +204,30 @@ void run_golden(const std::string& model_name) {
 
 TEST_CASE("golden tiny-linear: every frame, output and intermediate") { run_golden("tiny-linear"); }
 TEST_CASE("golden tiny-dpt: every frame, output and intermediate") { run_golden("tiny-dpt"); }
+TEST_CASE("golden: every other model in tests/data/golden") {
+  int others = 0;
+  for (const std::string& m : test::golden_models()) {
+    if (test::shipped_golden_model(m)) continue;
+    CAPTURE(m);
+    run_golden(m);
+    others++;
+  }
+  MESSAGE(others << " golden model(s) beside the shipped two");
+}
 
-TEST_CASE("golden: initial state, memory and positions") {
+TEST_CASE("golden: the shipped models are found, with their six frames") {
+  const std::vector<std::string> models = test::golden_models();
   for (const char* m : {"tiny-linear", "tiny-dpt"}) {
     CAPTURE(m);
+    CHECK(std::count(models.begin(), models.end(), m) == 1);
+    CHECK(test::golden_frames(m) == 6);
+  }
+}
+
+TEST_CASE("golden: initial state, memory and positions") {
+  for (const std::string& m : test::golden_models()) {
+    CAPTURE(m);
+    if (!test::exists(test::golden(m) + "/inter")) continue;
     mut3r::Model model;
     std::string err;
     REQUIRE_MESSAGE(model.load(test::out_dir() + "/" + m + ".gguf", &err) == mut3r::Status::ok, err);

@@ -15,7 +15,9 @@
 #include "mut3r/image.h"
 #include "mut3r/io.h"
 
+#include "test_json.h"
 #include "test_stb.h"
+#include "test_util.h"
 
 // ------------------------------------------------------------------------------------------
 // Heap allocation counter (this test binary only): Preprocessor::run must not allocate.
@@ -58,38 +60,6 @@ void write_bytes(const std::string& path, const std::vector<uint8_t>& d) {
   REQUIRE(f);
   if (!d.empty()) REQUIRE(std::fwrite(d.data(), 1, d.size(), f) == d.size());
   std::fclose(f);
-}
-
-std::string read_text(const std::string& path) {
-  auto d = read_bytes(path);
-  return std::string(d.begin(), d.end());
-}
-
-// Minimal reader for the flat info.json files: a number, a string or a list of numbers.
-std::vector<long> json_ints(const std::string& js, const std::string& key) {
-  std::vector<long> v;
-  size_t k = js.find("\"" + key + "\"");
-  REQUIRE_MESSAGE(k != std::string::npos, key);
-  size_t i = js.find(':', k) + 1;
-  while (js[i] == ' ' || js[i] == '\n') i++;
-  bool list = js[i] == '[';
-  if (list) i++;
-  for (;;) {
-    while (i < js.size() && (js[i] == ' ' || js[i] == '\n' || js[i] == ',')) i++;
-    if (i >= js.size() || js[i] == ']' || !(js[i] == '-' || (js[i] >= '0' && js[i] <= '9'))) break;
-    char* end = nullptr;
-    v.push_back(std::strtol(js.c_str() + i, &end, 10));
-    i = size_t(end - js.c_str());
-    if (!list) break;
-  }
-  return v;
-}
-std::string json_str(const std::string& js, const std::string& key) {
-  size_t k = js.find("\"" + key + "\"");
-  REQUIRE(k != std::string::npos);
-  size_t a = js.find('"', js.find(':', k) + 1);
-  size_t b = js.find('"', a + 1);
-  return js.substr(a + 1, b - a - 1);
 }
 
 void bytes_sink(void* ctx, void* data, int size) {
@@ -279,21 +249,34 @@ ImageU8 random_image(int w, int h, uint32_t seed) {
 
 // ------------------------------------------------------------------------------------------
 
+// extra/<case>/ of every golden model (tiny-dpt's five, and those of any golden model placed
+// beside the shipped ones): source.png, Pillow's resize, the final tensor.
 TEST_CASE("golden preprocessing cases: resize and tensor bit-exact to Pillow") {
-  const char* cases[] = {"down_203x131_s80", "up_61x37_s80", "round_160x133_s80",
-                         "portrait_131x203_s80", "s224_203x131"};
-  for (const char* name : cases) {
-    CAPTURE(name);
-    const std::string dir = kData + "/golden/tiny-dpt/extra/" + name + "/";
-    const std::string info = read_text(dir + "info.json");
-    REQUIRE(!info.empty());
-    const int size = int(json_ints(info, "size_arg").at(0));
-    const auto src_wh = json_ints(info, "source_size_wh");
-    const auto res_wh = json_ints(info, "resized_size_wh");
-    const auto out_wh = json_ints(info, "output_size_wh");
-    const auto box = json_ints(info, "crop_box_ltrb");
-    const long long_edge = json_ints(info, "long_edge_target").at(0);
-    const std::string filt = json_str(info, "filter");
+  CHECK(test::subdirectories(kData + "/golden/tiny-dpt/extra") ==
+        std::vector<std::string>{"down_203x131_s80", "portrait_131x203_s80", "round_160x133_s80",
+                                 "s224_203x131", "up_61x37_s80"});
+  std::vector<std::string> dirs;
+  for (const std::string& m : test::golden_models())
+    for (const std::string& c : test::subdirectories(kData + "/golden/" + m + "/extra"))
+      dirs.push_back(kData + "/golden/" + m + "/extra/" + c + "/");
+  CHECK(dirs.size() >= 5);
+  for (const std::string& dir : dirs) {
+    CAPTURE(dir);
+    const test::Json info = test::load_json(dir + "info.json");
+    auto ints = [&](const char* key) {
+      std::vector<long> v;
+      for (const test::Json& x : info[key].arr) v.push_back(long(x.i()));
+      REQUIRE_MESSAGE(!v.empty(), key);
+      return v;
+    };
+    const int size = int(info["size_arg"].i());
+    const auto src_wh = ints("source_size_wh");
+    const auto res_wh = ints("resized_size_wh");
+    const auto out_wh = ints("output_size_wh");
+    const auto box = ints("crop_box_ltrb");
+    const long long_edge = long(info["long_edge_target"].i());
+    const std::string filt = info["filter"].str;
+    REQUIRE((filt == "LANCZOS" || filt == "BICUBIC"));
 
     ImageU8 src, resized_ref;
     std::string err;
@@ -341,8 +324,10 @@ TEST_CASE("golden preprocessing cases: resize and tensor bit-exact to Pillow") {
   }
 }
 
-TEST_CASE("golden frames of both models: preprocess_image at the frame size equals inputs/") {
-  for (const char* model : {"tiny-linear", "tiny-dpt"}) {
+TEST_CASE("golden frames of every model: preprocess_image at the frame size equals inputs/") {
+  for (const std::string& model : test::golden_models()) {
+    if (!test::shipped_golden_model(model) && !test::exists(kData + "/golden/" + model + "/frames"))
+      continue;  // frames/ is optional beside the shipped models
     for (int i = 0;; i++) {
       char num[8];
       std::snprintf(num, sizeof num, "%03d", i);

@@ -40,7 +40,7 @@ struct RunErrors {
   Err pts_self, conf_self, pts_other, conf_other, rgb, pose;  // pose: camera_pose and c2w
 };
 
-// Runs the six golden frames (plain CUT3R) of `model_name` on the GGUF at `path`.
+// Runs every golden frame (plain CUT3R) of `model_name` on the GGUF at `path`.
 RunErrors run_against_golden(const std::string& model_name, const std::string& path,
                              mut3r::AttentionPrecision attention = mut3r::AttentionPrecision::automatic) {
   const std::string dir = test::golden(model_name);
@@ -56,7 +56,8 @@ RunErrors run_against_golden(const std::string& model_name, const std::string& p
   opt.attention = attention;
   mut3r::Stream stream;
   REQUIRE_MESSAGE(stream.create(model, opt, &err) == mut3r::Status::ok, err);
-  for (int t = 0; t < 6; t++) {
+  const int frames = test::golden_frames(model_name);
+  for (int t = 0; t < frames; t++) {
     const std::string T = test::frame_tag(t);
     const mut3r::NpyArray img = test::load_npy(dir + "/inputs/img_" + T + ".npy");
     mut3r::FrameOutputs out;
@@ -102,10 +103,20 @@ GgmlType type_of(const mut3r::GgufFile& f, const std::string& name) {
   return t->type;
 }
 
+// A weight matrix's type in a q8_0 file under the default policy (not kept): Q8_0 if its rows
+// make whole blocks of 32, else f16.
+GgmlType q8_matrix_type(const mut3r::GgufFile& f, const std::string& name) {
+  const mut3r::GgufTensor* t = f.tensor(name);
+  REQUIRE_MESSAGE(t, "no tensor " << name);
+  REQUIRE(t->shape.size() == 2);
+  return t->shape[1] % 32 == 0 ? GgmlType::q8_0 : GgmlType::f16;
+}
+
 }  // namespace
 
+// Every golden model (test::golden_models: the shipped two and any placed beside them).
 TEST_CASE("quantized golden models: f16 within 5e-3 of the f32 outputs, every frame") {
-  for (const char* m : {"tiny-linear", "tiny-dpt"}) {
+  for (const std::string& m : test::golden_models()) {
     CAPTURE(m);
     const RunErrors e = run_against_golden(m, model_path(m, "f16"));
     print(std::string(m) + " f16", e);
@@ -118,7 +129,7 @@ TEST_CASE("quantized golden models: f16 within 5e-3 of the f32 outputs, every fr
 
 TEST_CASE("quantized golden models: q8_0 mean relative error within limits, every frame, f32 and bf16 attention") {
   using P = mut3r::AttentionPrecision;
-  for (const char* m : {"tiny-linear", "tiny-dpt"}) {
+  for (const std::string& m : test::golden_models()) {
     CAPTURE(m);
     // auto: bf16 products where the CPU has a bf16 dot product; forced each way as well.
     for (P att : {P::automatic, P::f32, P::bf16}) {
@@ -147,7 +158,7 @@ TEST_CASE("quantized golden models: q8_0 mean relative error within limits, ever
 
 TEST_CASE("storage policy of the converted files") {
   std::string err;
-  for (const char* m : {"tiny-linear", "tiny-dpt"}) {
+  for (const std::string& m : test::golden_models()) {
     CAPTURE(m);
     mut3r::GgufFile f32, f16, q8;
     REQUIRE(f32.open(model_path(m, ""), &err) == mut3r::Status::ok);
@@ -160,8 +171,7 @@ TEST_CASE("storage policy of the converted files") {
     CHECK(q8.value("cut3r.weight_keep")->s.find("patch_embed.*") != std::string::npos);
     // Matrices at the target type, kept ones one step up, everything else f32.
     CHECK(type_of(f16, "enc_blocks.0.attn.qkv.weight") == GgmlType::f16);
-    CHECK(type_of(q8, "enc_blocks.0.attn.qkv.weight") == GgmlType::q8_0);
-    CHECK(type_of(q8, "dec_blocks.3.mlp.fc2.weight") == GgmlType::q8_0);
+    CHECK(type_of(q8, "enc_blocks.0.attn.qkv.weight") == q8_matrix_type(q8, "enc_blocks.0.attn.qkv.weight"));
     CHECK(type_of(q8, "patch_embed.proj.weight") == GgmlType::f16);
     CHECK(type_of(f16, "patch_embed.proj.weight") == GgmlType::f32);
     CHECK(type_of(q8, "head.pose_head.mlp.fc2.weight") == GgmlType::f16);
@@ -171,13 +181,15 @@ TEST_CASE("storage policy of the converted files") {
       CHECK(type_of(*f, "register_tokens.weight") == GgmlType::f32);
       CHECK(type_of(*f, "pose_retriever.mem") == GgmlType::f32);
     }
-    if (std::string(m) == "tiny-dpt") {
+    mut3r::ModelConfig cfg;
+    REQUIRE(mut3r::config_from_gguf(q8, &cfg, &err) == mut3r::Status::ok);
+    const std::string last_dec = "dec_blocks." + std::to_string(cfg.dec_depth - 1);
+    CHECK(type_of(q8, last_dec + ".mlp.fc2.weight") == q8_matrix_type(q8, last_dec + ".mlp.fc2.weight"));
+    if (cfg.head_type == mut3r::HeadType::dpt) {
       CHECK(type_of(q8, "head.dpt_self.act_postprocess.0.1.weight") == GgmlType::f32);  // ConvT
       CHECK(type_of(q8, "head.dpt_self.head.4.weight") == GgmlType::f32);  // the last conv, kept
       // Convolutions: Q8_0, tap-major, where the input channels make whole blocks and there
       // are enough outputs; else f32.
-      mut3r::ModelConfig cfg;
-      REQUIRE(mut3r::config_from_gguf(q8, &cfg, &err) == mut3r::Status::ok);
       int q8_convs = 0;
       for (const mut3r::TensorSpec& s : mut3r::expected_tensors(cfg)) {
         if (s.use != mut3r::TensorUse::conv) continue;
@@ -192,9 +204,9 @@ TEST_CASE("storage policy of the converted files") {
         CHECK(type_of(f16, s.name) == GgmlType::f32);
         q8_convs += t->type == GgmlType::q8_0;
       }
-      CHECK(q8_convs > 10);
+      CHECK(q8_convs > (test::shipped_golden_model(m) ? 10 : 0));
     } else {
-      CHECK(type_of(q8, "head.proj.fc1.weight") == GgmlType::q8_0);
+      CHECK(type_of(q8, "head.proj.fc1.weight") == q8_matrix_type(q8, "head.proj.fc1.weight"));
       CHECK(type_of(q8, "head.proj.fc2.weight") == GgmlType::f16);
     }
     CHECK(q8.size_bytes() < f16.size_bytes());

@@ -10,6 +10,7 @@
 #include <cstdint>
 #include <cstdio>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <iterator>
 #include <string>
@@ -60,11 +61,45 @@ inline std::vector<uint8_t> read_bytes(const std::string& path) {
 inline std::string data_dir() { return MUT3R_TEST_DATA; }
 inline std::string out_dir() { return MUT3R_TEST_OUT; }
 inline std::string golden(const std::string& model) { return data_dir() + "/golden/" + model; }
+inline bool exists(const std::string& path) { return std::filesystem::exists(path); }
+
+// The golden models: every directory of tests/data/golden with a model.pth, sorted. Besides
+// the two shipped ones (tiny-linear, tiny-dpt), any other golden directory of the same layout
+// (tests/data/README.md) dropped there is converted (convert_golden.cmake) and checked by the
+// golden tests, the quantization tests, the MUT3R variants and the preprocessing cases too.
+inline std::vector<std::string> golden_models() {
+  std::vector<std::string> names;
+  for (const auto& e : std::filesystem::directory_iterator(data_dir() + "/golden"))
+    if (e.is_directory() && exists((e.path() / "model.pth").string()))
+      names.push_back(e.path().filename().string());
+  std::sort(names.begin(), names.end());
+  return names;
+}
+inline bool shipped_golden_model(const std::string& model) {
+  return model == "tiny-linear" || model == "tiny-dpt";
+}
+// Subdirectories of dir, sorted (none if it does not exist).
+inline std::vector<std::string> subdirectories(const std::string& dir) {
+  std::vector<std::string> names;
+  if (!exists(dir)) return names;
+  for (const auto& e : std::filesystem::directory_iterator(dir))
+    if (e.is_directory()) names.push_back(e.path().filename().string());
+  std::sort(names.begin(), names.end());
+  return names;
+}
 
 inline std::string frame_tag(int t) {
   char b[16];
   std::snprintf(b, sizeof b, "%03d", t);
   return b;
+}
+
+// A golden model's frame count: its inputs/img_XXX.npy files, consecutive from 000.
+inline int golden_frames(const std::string& model) {
+  int n = 0;
+  while (exists(golden(model) + "/inputs/img_" + frame_tag(n) + ".npy")) n++;
+  REQUIRE_MESSAGE(n >= 2, model << ": a golden model needs two or more frames in inputs/");
+  return n;
 }
 
 inline mut3r::NpyArray load_npy(const std::string& path) {

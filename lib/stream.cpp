@@ -1,5 +1,6 @@
 // Model (weights) and Stream (per-sequence state + arena): the C++ API.
 #include <cmath>
+#include <cstdint>
 #include <cstdlib>
 #include <cstring>
 #include <new>
@@ -17,6 +18,26 @@ namespace {
 Status fail(std::string* err, Status s, const std::string& msg) {
   if (err) *err = msg;
   return s;
+}
+
+// Index of the first NaN or infinity of x[0..n), or n. The bits' exponent field (all ones
+// only for those), in blocks whose test vectorises; the position only once one is found.
+size_t first_non_finite(const float* x, size_t n) {
+  constexpr uint32_t kExp = 0x7f800000u;
+  constexpr size_t kBlock = 1024;
+  for (size_t b = 0; b < n; b += kBlock) {
+    const size_t e = b + kBlock < n ? b + kBlock : n;
+    uint32_t bad = 0;
+    for (size_t i = b; i < e; i++) {
+      uint32_t u;
+      std::memcpy(&u, x + i, 4);
+      bad |= uint32_t((u & kExp) == kExp);
+    }
+    if (bad)
+      for (size_t i = b; i < e; i++)
+        if (!std::isfinite(x[i])) return i;
+  }
+  return n;
 }
 }  // namespace
 
@@ -266,6 +287,16 @@ Status Stream::step(const float* image_chw, FrameOutputs* out, std::string* err)
   if (!impl_) return fail(err, Status::invalid_argument, "stream is not created");
   if (!image_chw) return fail(err, Status::invalid_argument, "image is null");
   Impl& im = *impl_;
+  // A NaN or infinity would reach the recurrent state and every later frame: refused before
+  // anything runs, the stream as it was.
+  const size_t plane = size_t(im.opt.width) * size_t(im.opt.height);
+  const size_t bad = first_non_finite(image_chw, 3 * plane);
+  if (bad < 3 * plane)
+    return fail(err, Status::invalid_argument,
+                "image has a non-finite value (" + std::string(std::isnan(image_chw[bad]) ? "NaN" : "infinity") +
+                    ") at channel " + std::to_string(bad / plane) + ", row " +
+                    std::to_string(bad % plane / size_t(im.opt.width)) + ", column " +
+                    std::to_string(bad % size_t(im.opt.width)) + "; frame not run, stream unchanged");
   Ctx c = im.ctx();
   kernels::set_threads(im.threads);  // this thread's kernels: the count the arena was planned for
   im.arena.release(im.persistent_mark);

@@ -6,12 +6,14 @@
 #include <doctest/doctest.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <string>
 #include <vector>
 
 #include "gguf.h"
 #include "mut3r/mut3r.h"
+#include "mut3r/mut3r_c.h"
 #include "test_util.h"
 
 using mut3r::Status;
@@ -119,4 +121,82 @@ void sweep_header(const std::string& name) {
 TEST_CASE("GGUF blobs with a changed header byte: an error with a message, or a model that runs") {
   sweep_header("tiny-linear");
   sweep_header("tiny-dpt-q8_0");
+}
+
+// A frame with a NaN or infinity would poison the recurrent state (and so every later frame):
+// step() refuses it before anything runs, and the stream goes on as if it had not been given.
+TEST_CASE("a frame with a NaN or infinity: refused with its position, the stream unchanged") {
+  mut3r::Model m;
+  std::string err;
+  REQUIRE_MESSAGE(m.load(test::out_dir() + "/tiny-dpt.gguf", &err) == Status::ok, err);
+  const std::string dir = test::golden("tiny-dpt");
+  const mut3r::NpyArray img0 = test::load_npy(dir + "/inputs/img_000.npy");
+  const mut3r::NpyArray img1 = test::load_npy(dir + "/inputs/img_001.npy");
+  mut3r::StreamOptions opt;
+  opt.height = int(img0.shape[2]);
+  opt.width = int(img0.shape[3]);
+  opt.gate.enabled = false;
+  mut3r::Stream st;
+  REQUIRE_MESSAGE(st.create(m, opt, &err) == Status::ok, err);
+  const size_t plane = size_t(opt.width) * size_t(opt.height);
+  struct Bad {
+    size_t at;
+    float v;
+    std::string message;
+  };
+  const float inf = INFINITY;
+  const Bad bads[] = {
+      {0, NAN, "(NaN) at channel 0, row 0, column 0"},
+      {plane + 2 * size_t(opt.width) + 3, inf, "(infinity) at channel 1, row 2, column 3"},
+      {3 * plane - 1, -inf, "(infinity) at channel 2, row " + std::to_string(opt.height - 1) +
+                                ", column " + std::to_string(opt.width - 1) + ";"},
+      {1500, -NAN, "(NaN) at channel 0"},
+  };
+  mut3r::FrameOutputs out;
+  for (int round = 0; round < 2; round++) {  // before frame 0, and between frames 0 and 1
+    const mut3r::NpyArray& good = round == 0 ? img0 : img1;
+    for (const Bad& b : bads) {
+      CAPTURE(b.at);
+      std::vector<float> img = good.data;
+      img[b.at] = b.v;
+      err.clear();
+      CHECK(st.step(img.data(), &out, &err) == Status::invalid_argument);
+      CHECK_MESSAGE(err.find(b.message) != std::string::npos, err);
+      CHECK(st.frames_done() == round);
+    }
+    // The good frame: the golden outputs of frame `round`, as if the bad ones had not been.
+    REQUIRE_MESSAGE(st.step(good.data.data(), &out, &err) == Status::ok, err);
+    CHECK(out.frame_index == round);
+    const std::string T = test::frame_tag(round);
+    test::check_abs("camera_pose", out.camera_pose, test::load_npy(dir + "/out/" + T + "_camera_pose.npy").data, 7, 1e-4);
+    test::check_rel("pts3d_in_self_view", out.pts3d_in_self_view,
+                    test::load_npy(dir + "/out/" + T + "_pts3d_in_self_view.npy").data, 3 * plane, 2e-4);
+  }
+  // Large finite values are the caller's business: run, not refused.
+  std::vector<float> big = img1.data;
+  big[7] = 3.0e38f;
+  CHECK(st.step(big.data(), &out, &err) == Status::ok);
+}
+
+TEST_CASE("C API: a frame with a NaN is MUT3R_INVALID_ARGUMENT, the stream unchanged") {
+  mut3r_model* m = nullptr;
+  REQUIRE(mut3r_model_load((test::out_dir() + "/tiny-dpt.gguf").c_str(), &m) == MUT3R_OK);
+  mut3r::NpyArray img = test::load_npy(test::golden("tiny-dpt") + "/inputs/img_000.npy");
+  mut3r_stream_options opt;
+  mut3r_stream_options_init(&opt);
+  opt.height = int(img.shape[2]);
+  opt.width = int(img.shape[3]);
+  mut3r_stream* s = nullptr;
+  REQUIRE(mut3r_stream_create(m, &opt, &s) == MUT3R_OK);
+  img.data[100] = NAN;
+  mut3r_frame fr;
+  CHECK(mut3r_stream_step(s, img.data.data(), &fr) == MUT3R_INVALID_ARGUMENT);
+  CHECK(std::string(mut3r_last_error()).find("non-finite value (NaN)") != std::string::npos);
+  int frames = -1;
+  CHECK(mut3r_stream_frames_done(s, &frames) == MUT3R_OK);
+  CHECK(frames == 0);
+  img.data[100] = 0.0f;
+  CHECK(mut3r_stream_step(s, img.data.data(), &fr) == MUT3R_OK);
+  mut3r_stream_free(s);
+  mut3r_model_free(m);
 }

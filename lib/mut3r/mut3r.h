@@ -183,7 +183,8 @@ class Stream {
                                  std::string* err = nullptr);
 
   Status create(const Model& model, const StreamOptions& opt, std::string* err = nullptr);
-  // image: normalised [3, H, W] float in [-1, 1] (see preprocess_image()).
+  // image: normalised [3, H, W] float in [-1, 1] (see preprocess_image()). An image with a NaN
+  // or infinity is refused (invalid_argument, the stream unchanged): it would poison the state.
   Status step(const float* image_chw, FrameOutputs* out, std::string* err = nullptr);
   // Restart the sequence: the next step() is frame 0 again.
   void reset();

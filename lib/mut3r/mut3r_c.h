@@ -176,7 +176,8 @@ int mut3r_stream_plan_arena_bytes(const mut3r_model* model, const mut3r_stream_o
 /* Creates a stream (the only allocation, unless opt->arena is given). On failure *out = NULL. */
 int mut3r_stream_create(const mut3r_model* model, const mut3r_stream_options* opt,
                         mut3r_stream** out);
-/* Runs one frame. image_chw: normalised [3, H, W] float in [-1, 1] (CUT3R preprocessing). */
+/* Runs one frame. image_chw: normalised [3, H, W] float in [-1, 1] (CUT3R preprocessing). An
+   image with a NaN or infinity is MUT3R_INVALID_ARGUMENT, the stream unchanged. */
 int mut3r_stream_step(mut3r_stream* stream, const float* image_chw, mut3r_frame* out);
 /* Restarts the sequence: the next step is frame 0 again. */
 int mut3r_stream_reset(mut3r_stream* stream);

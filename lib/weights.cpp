@@ -11,8 +11,10 @@ namespace mut3r {
 
 LinearW LinearW::rows(int64_t r0, int64_t n) const {
   // WeightType's values are GGML's type ids, so GGUF's row size is the matrix's.
+  // Arena planning runs the forward pass on null weights: their views stay null.
   const size_t row = ggml_row_bytes(static_cast<GgmlType>(w.type), w.cols);
-  return LinearW{kernels::Matrix{w.type, static_cast<const uint8_t*>(w.data) + size_t(r0) * row, n, w.cols},
+  const uint8_t* data = static_cast<const uint8_t*>(w.data);
+  return LinearW{kernels::Matrix{w.type, data ? data + size_t(r0) * row : nullptr, n, w.cols},
                  b ? b + r0 : nullptr};
 }
 namespace {

@@ -341,6 +341,12 @@ TEST_CASE("LinearW::rows: a view of some outputs multiplies as those outputs of 
     k::linear(x.data(), 1, K, part.w, part.b, some.data(), n);
     CHECK(std::memcmp(some.data(), all.data() + r0, sizeof(float) * n) == 0);
   }
+  // The arena planner's null weights: a view of them is null too (no arithmetic on null).
+  const mut3r::LinearW none{k::Matrix{k::WeightType::q8_0, nullptr, 64, 32}, nullptr};
+  const mut3r::LinearW part = none.rows(16, 8);
+  CHECK(part.w.data == nullptr);
+  CHECK(part.b == nullptr);
+  CHECK(part.w.rows == 8);
 }
 
 TEST_CASE("engine on any mix: convolution weights stored f16") {

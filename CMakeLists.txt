@@ -33,6 +33,15 @@ if(MUT3R_SANITIZE)
   add_compile_options(-fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer)
   add_link_options(-fsanitize=address,undefined)
 endif()
+# libFuzzer binaries of the fuzz targets (tests/fuzz/, clang only; with MUT3R_SANITIZE):
+# everything built with the fuzzer's coverage instrumentation.
+option(MUT3R_FUZZ "Build the libFuzzer binaries of tests/fuzz (clang)" OFF)
+if(MUT3R_FUZZ)
+  if(NOT CMAKE_CXX_COMPILER_ID MATCHES "Clang")
+    message(FATAL_ERROR "MUT3R_FUZZ needs clang (libFuzzer): -DCMAKE_CXX_COMPILER=clang++-14")
+  endif()
+  add_compile_options(-fsanitize=fuzzer-no-link)
+endif()
 
 # Debian ships stb and doctest as headers under /usr/include/<name>/.
 find_path(STB_INCLUDE_DIR stb_image.h PATH_SUFFIXES stb REQUIRED)

@@ -135,9 +135,11 @@ void q8_quantize_rows_generic(const float* x, int64_t M, int64_t ldx, int64_t K,
       const float id = d > 0.0f ? 1.0f / d : 0.0f;
       for (int j = 0; j < kQ8Block; j++) {
         const int64_t i = b * kQ8Block + j;
-        // Round half away from zero, in float (the SIMD quantizers do exactly this).
+        // Round half away from zero, in float (the SIMD quantizers do exactly this). |v| <= 127
+        // but for a NaN (which amax passed over): 0, not a NaN converted to an integer.
         const float v = i < K ? xr[i] * id : 0.0f;
-        q[i] = int8_t(int32_t(std::fabs(v) + 0.5f) * (v < 0.0f ? -1 : 1));
+        const float r = std::fabs(v) + 0.5f;
+        q[i] = int8_t(r < 128.0f ? int32_t(r) * (v < 0.0f ? -1 : 1) : 0);
       }
       a.d[m * nb + b] = d;
     }
@@ -154,11 +156,17 @@ void encode_q8_0(const float* x, int64_t n, void* out) {
   for (int64_t b = 0; b < n / kQ8Block; b++) {
     const float* xb = x + b * kQ8Block;
     float amax = 0.0f;
-    for (int j = 0; j < kQ8Block; j++) amax = std::max(amax, std::fabs(xb[j]));
-    const float d = amax / 127.0f;
-    const float id = d > 0.0f ? 1.0f / d : 0.0f;
+    bool finite = true;
+    for (int j = 0; j < kQ8Block; j++) {
+      amax = std::max(amax, std::fabs(xb[j]));
+      finite = finite && std::isfinite(xb[j]);
+    }
+    // A block with a NaN or infinity (a damaged checkpoint) keeps it as f32 would: its scale
+    // is NaN, so every product with it is; its values are 0.
+    const float d = finite ? amax / 127.0f : NAN;
+    const float id = finite && d > 0.0f ? 1.0f / d : 0.0f;
     blocks[b].d = fp32_to_fp16_bits(d);
-    for (int j = 0; j < kQ8Block; j++) blocks[b].qs[j] = int8_t(std::round(xb[j] * id));
+    for (int j = 0; j < kQ8Block; j++) blocks[b].qs[j] = int8_t(finite ? std::round(xb[j] * id) : 0.0f);
   }
 }
 

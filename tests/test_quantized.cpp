@@ -13,6 +13,7 @@
 #include "convert.h"
 #include "gguf.h"
 #include "kernels.h"
+#include "kernels_internal.h"
 #include "mut3r/compare.h"
 #include "mut3r/mut3r.h"
 #include "test_util.h"
@@ -289,6 +290,19 @@ TEST_CASE("encode_q8_0: GGUF's block rule") {
   std::vector<float> z(32, 0.0f);
   mut3r::kernels::encode_q8_0(z.data(), 32, b.data());
   for (int j = 0; j < 34; j++) CHECK(b[j] == 0);
+  // A block with a NaN or an infinity (a damaged checkpoint): NaN scale, as f32 would give
+  // NaN products; values 0. The other block is untouched.
+  for (const float bad : {NAN, INFINITY, -INFINITY}) {
+    std::vector<float> y = x;
+    y[37] = bad;
+    mut3r::kernels::encode_q8_0(y.data(), 64, b.data());
+    uint16_t h0, h1;
+    std::memcpy(&h0, b.data(), 2);
+    std::memcpy(&h1, b.data() + 34, 2);
+    CHECK(std::isnan(mut3r::kernels::fp16_bits_to_fp32(h1)));
+    CHECK(std::isfinite(mut3r::kernels::fp16_bits_to_fp32(h0)));
+    for (int j = 0; j < 32; j++) CHECK(b[34 + 2 + j] == 0);
+  }
 }
 
 namespace {

@@ -249,12 +249,12 @@ std::vector<float> dpt_tail_by_bands(const mut3r::Model& m, const mut3r::DptW& W
                                      const std::vector<float>& t, int h, int w, int band) {
   mut3r::Arena arena;
   mut3r::Ctx c{arena, m.config(), m.weights(), mut3r::GateParams()};
-  arena.begin_plan();
-  mut3r::dpt_tail_forward(c, W, nullptr, h, w, band, nullptr);
+  std::vector<float> out(size_t(W.head4.c_out) * 16 * h * w, NAN);
+  arena.begin_plan();  // the same pointers, not touched
+  mut3r::dpt_tail_forward(c, W, t.data(), h, w, band, out.data());
   std::vector<float> buf(arena.peak() / sizeof(float) + 16);
   void* base = reinterpret_cast<void*>((reinterpret_cast<uintptr_t>(buf.data()) + 63) / 64 * 64);
   arena.begin_run(base, arena.peak());
-  std::vector<float> out(size_t(W.head4.c_out) * 16 * h * w, NAN);
   mut3r::dpt_tail_forward(c, W, t.data(), h, w, band, out.data());
   REQUIRE(!arena.overflowed());
   return out;

@@ -24,12 +24,15 @@ mut3r_warnings(mut3r_kernels)
 # baseline) and ARM, and a variant's scalar tails match the reference bit for bit.
 target_compile_options(mut3r_kernels PRIVATE -ffp-contract=off)
 
+# xsimd trips GCC 12's -Wmaybe-uninitialized on its _mm*_undefined_* uses: a false positive
+# (the flag is GCC's; clang has -Wuninitialized only).
+set(MUT3R_XSIMD_NO_WARN "$<$<CXX_COMPILER_ID:GNU>:-Wno-maybe-uninitialized>;-Wno-uninitialized")
+
 # variant(<NAME> <source> <flags>...): adds the source with its own flags and tells the
 # dispatcher the variant exists (MUT3R_HAVE_<NAME>).
 function(mut3r_variant name src)
   target_sources(mut3r_kernels PRIVATE ${src})
-  # xsimd trips GCC 12's -Wmaybe-uninitialized on its _mm*_undefined_* uses: a false positive.
-  set_source_files_properties(${src} PROPERTIES COMPILE_OPTIONS "${ARGN};-Wno-maybe-uninitialized;-Wno-uninitialized")
+  set_source_files_properties(${src} PROPERTIES COMPILE_OPTIONS "${ARGN};${MUT3R_XSIMD_NO_WARN}")
   set_property(SOURCE dispatch.cpp APPEND PROPERTY COMPILE_DEFINITIONS MUT3R_HAVE_${name})
 endfunction()
 
@@ -42,7 +45,7 @@ if(MUT3R_SIMD)
     mut3r_variant(AVX2 isa_x86_avx2.cpp -mavx2 -mfma -mf16c)
     target_sources(mut3r_kernels PRIVATE q8_x86_avxvnni.cpp)
     set_source_files_properties(q8_x86_avxvnni.cpp PROPERTIES
-      COMPILE_OPTIONS "-mavx2;-mfma;-mf16c;-mavxvnni;-Wno-maybe-uninitialized;-Wno-uninitialized")
+      COMPILE_OPTIONS "-mavx2;-mfma;-mf16c;-mavxvnni;${MUT3R_XSIMD_NO_WARN}")
     mut3r_variant(AVX512 isa_x86_avx512.cpp
                   -mavx512f -mavx512bw -mavx512dq -mavx512vl -mavx512vnni -mavx2 -mfma -mf16c)
     # The avx512 variant's bf16 attention: its own source, as the variant runs without BF16.

@@ -9,11 +9,11 @@ namespace mut3r {
 namespace kernels {
 namespace {
 
-struct TraitsAvxVnni {  // only the epilogue of the body is used here
+struct TraitsAvxVnni {  // only the epilogue of the body is used here (the rest: unused)
   using arch = xsimd::fma3<xsimd::avx2>;
-  static constexpr int MR = 6, NRV = 2, KC = 384, TT = 8;
-  static constexpr int KC_CONV = KC;  // conv: same K block, panel-outer order
-  static constexpr int ATT_BQ = 4, ATT_BKV = 3, ATT_DC = 3;
+  [[maybe_unused]] static constexpr int MR = 6, NRV = 2, KC = 384, TT = 8;
+  [[maybe_unused]] static constexpr int KC_CONV = KC;  // conv: same K block, panel-outer order
+  [[maybe_unused]] static constexpr int ATT_BQ = 4, ATT_BKV = 3, ATT_DC = 3;
   static void transpose_f32(const float* s, int64_t lds, float* d, int64_t ldd) { x86::transpose8_f32(s, lds, d, ldd); }
   static void transpose_f16(const uint16_t* s, int64_t lds, float* d, int64_t ldd) { x86::transpose8_f16(s, lds, d, ldd); }
   static xsimd::batch<float, arch> load_f16(const uint16_t* p) { return x86::load8_f16(p); }
@@ -21,7 +21,7 @@ struct TraitsAvxVnni {  // only the epilogue of the body is used here
   static xsimd::batch<float, arch> fp16_round(xsimd::batch<float, arch> v) {
     return _mm256_cvtph_ps(_mm256_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
   }
-  static constexpr void (*q8_linear)(const float*, int64_t, int64_t, const Matrix&, const float*,
+  [[maybe_unused]] static constexpr void (*q8_linear)(const float*, int64_t, int64_t, const Matrix&, const float*,
                                      float*, int64_t, Epilogue, void*) = nullptr;
 };
 

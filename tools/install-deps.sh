@@ -2,10 +2,15 @@
 # Installs the Debian 12 packages mut3r builds with. Idempotent; uses sudo when not root.
 #   tools/install-deps.sh          native build and tests
 #   tools/install-deps.sh --cross  also the ARM cross compilers and qemu-user
+#   tools/install-deps.sh --test   what tools/test.sh needs: --cross, and clang with its
+#                                  sanitizer runtimes (the sanitized build; the fuzz targets)
 set -euo pipefail
 pkgs=(build-essential cmake pkgconf libomp-dev libxsimd-dev libstb-dev doctest-dev)
-if [ "${1:-}" = "--cross" ]; then
+if [ "${1:-}" = "--cross" ] || [ "${1:-}" = "--test" ]; then
   pkgs+=(g++-aarch64-linux-gnu g++-arm-linux-gnueabihf qemu-user)
+fi
+if [ "${1:-}" = "--test" ]; then
+  pkgs+=(clang-14 libclang-rt-14-dev)
 fi
 missing=()
 for p in "${pkgs[@]}"; do

@@ -89,6 +89,8 @@ const mut3r::Model& tiny_dpt() { return golden_model("tiny-dpt"); }
 // The options a golden variant ran with, from its variant.json. The engine's constants must
 // be the ones it used (eps, std_eps); its aggregated layers are a range.
 mut3r::GateOptions gate_from_variant(const test::Json& v, const mut3r::ModelConfig& cfg) {
+  for (const char* key : {"beta", "tau", "layers", "agg_layers", "gates", "mode", "eps", "std_eps", "D"})
+    REQUIRE_MESSAGE(v.has(key), "variant.json has no " << key);
   mut3r::GateOptions g;
   g.beta = float(v["beta"].num);
   g.tau = float(v["tau"].num);

@@ -7,7 +7,8 @@ file(GLOB entries LIST_DIRECTORIES true RELATIVE ${DATA}/golden ${DATA}/golden/*
 list(SORT entries)
 set(models "")
 foreach(m ${entries})
-  if(IS_DIRECTORY ${DATA}/golden/${m} AND EXISTS ${DATA}/golden/${m}/model.pth)
+  if(IS_DIRECTORY ${DATA}/golden/${m} AND EXISTS ${DATA}/golden/${m}/model.pth
+     AND NOT IS_DIRECTORY ${DATA}/golden/${m}/model.pth)
     list(APPEND models ${m})
   endif()
 endforeach()

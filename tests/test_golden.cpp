@@ -4,6 +4,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <filesystem>
+#include <fstream>
 #include <map>
 #include <string>
 #include <vector>
@@ -213,6 +215,19 @@ TEST_CASE("golden: every other model in tests/data/golden") {
     others++;
   }
   MESSAGE(others << " golden model(s) beside the shipped two");
+}
+
+TEST_CASE("golden: a folder is a golden model when it holds a model.pth") {
+  namespace fs = std::filesystem;
+  const fs::path root = fs::path(test::out_dir()) / "golden-discovery";
+  fs::remove_all(root);
+  for (const char* d : {"b-model", "a-model", "no-checkpoint", "model.pth-file-only"}) fs::create_directories(root / d);
+  for (const char* f : {"b-model/model.pth", "a-model/model.pth", "a-model/other.pth"}) std::ofstream(root / f) << "x";
+  std::ofstream(root / "model.pth") << "x";                     // a file at the top: not a model
+  fs::create_directories(root / "no-checkpoint" / "model.pth");  // a folder, not a checkpoint
+  CHECK(test::golden_models(root.string()) == std::vector<std::string>{"a-model", "b-model"});
+  CHECK(test::golden_models((root / "absent").string()).empty());
+  fs::remove_all(root);
 }
 
 TEST_CASE("golden: the shipped models are found, with their six frames") {

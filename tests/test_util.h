@@ -63,21 +63,6 @@ inline std::string out_dir() { return MUT3R_TEST_OUT; }
 inline std::string golden(const std::string& model) { return data_dir() + "/golden/" + model; }
 inline bool exists(const std::string& path) { return std::filesystem::exists(path); }
 
-// The golden models: every directory of tests/data/golden with a model.pth, sorted. Besides
-// the two shipped ones (tiny-linear, tiny-dpt), any other golden directory of the same layout
-// (tests/data/README.md) dropped there is converted (convert_golden.cmake) and checked by the
-// golden tests, the quantization tests, the MUT3R variants and the preprocessing cases too.
-inline std::vector<std::string> golden_models() {
-  std::vector<std::string> names;
-  for (const auto& e : std::filesystem::directory_iterator(data_dir() + "/golden"))
-    if (e.is_directory() && exists((e.path() / "model.pth").string()))
-      names.push_back(e.path().filename().string());
-  std::sort(names.begin(), names.end());
-  return names;
-}
-inline bool shipped_golden_model(const std::string& model) {
-  return model == "tiny-linear" || model == "tiny-dpt";
-}
 // Subdirectories of dir, sorted (none if it does not exist).
 inline std::vector<std::string> subdirectories(const std::string& dir) {
   std::vector<std::string> names;
@@ -86,6 +71,20 @@ inline std::vector<std::string> subdirectories(const std::string& dir) {
     if (e.is_directory()) names.push_back(e.path().filename().string());
   std::sort(names.begin(), names.end());
   return names;
+}
+
+// The golden models: every directory of `root` (tests/data/golden) with a model.pth, sorted.
+// Besides the two shipped ones (tiny-linear, tiny-dpt), any other golden directory of the same
+// layout (tests/data/README.md) dropped there is converted (convert_golden.cmake) and checked
+// by the golden tests, the quantization tests, the MUT3R variants and the preprocessing cases.
+inline std::vector<std::string> golden_models(const std::string& root = data_dir() + "/golden") {
+  std::vector<std::string> names;
+  for (const std::string& d : subdirectories(root))
+    if (std::filesystem::is_regular_file(root + "/" + d + "/model.pth")) names.push_back(d);
+  return names;
+}
+inline bool shipped_golden_model(const std::string& model) {
+  return model == "tiny-linear" || model == "tiny-dpt";
 }
 
 inline std::string frame_tag(int t) {

@@ -1,5 +1,5 @@
 # Converts the golden checkpoints to GGUF for the tests: f32 (the golden comparisons), f16 and
-# q8_0 (the quantization accuracy tests). Every directory of golden/ with a model.pth: the two
+# q8_0 (the quantization accuracy tests). Every directory of golden/ with a model.pth: the
 # shipped models and any other golden model placed beside them.
 cmake_minimum_required(VERSION 3.16)  # IN_LIST in script mode
 get_filename_component(DATA "${DATA}" ABSOLUTE)
@@ -12,7 +12,7 @@ foreach(m ${entries})
     list(APPEND models ${m})
   endif()
 endforeach()
-foreach(m tiny-linear tiny-dpt)
+foreach(m tiny-linear tiny-dpt tiny-dpt-portrait)
   if(NOT m IN_LIST models)
     message(FATAL_ERROR "golden model ${m} missing: ${DATA}/golden/${m}/model.pth")
   endif()

@@ -212,13 +212,14 @@ TEST_CASE("MUT3R golden: every variant of every other golden model") {
         std::vector<std::string>{"beta2-layers0-2", "default", "self-only", "streaming"});
   int variants = 0;
   for (const std::string& m : test::golden_models()) {
-    if (test::shipped_golden_model(m)) continue;
+    if (test::main_golden_model(m)) continue;
     for (const std::string& v : test::subdirectories(test::golden(m) + "/mut3r")) {
       check_variant(m, v);
       variants++;
     }
   }
-  MESSAGE(variants << " variant(s) of golden models beside the shipped two");
+  MESSAGE(variants << " variant(s) of golden models other than tiny-dpt");
+  CHECK(variants >= 2);  // tiny-dpt-portrait's two are shipped: this case is never empty
 }
 
 TEST_CASE("MUT3R invariants: beta = 0 and g = 0 give plain CUT3R bit for bit") {

@@ -91,10 +91,9 @@ void run_golden(const std::string& model_name) {
   const int Cd = cfg.dec_dim, Ce = cfg.enc_dim, n1 = N + 1;
   const size_t HW = size_t(opt.width) * opt.height;
   const bool dpt = cfg.head_type == mut3r::HeadType::dpt;
-  // The intermediates: in both shipped models; a golden model placed beside them may have
-  // its outputs only.
+  // The intermediates: in both main models; another golden model may have its outputs only.
   const bool inter = test::exists(dir + "/inter");
-  CHECK((inter || !test::shipped_golden_model(model_name)));
+  CHECK((inter || !test::main_golden_model(model_name)));
   if (!inter) MESSAGE(model_name << ": no inter/, outputs only");
   const int frames = test::golden_frames(model_name);
   int qk_frames = 0, dpt_raw_frames = 0;  // frames with those intermediates (0 and 1; 0)
@@ -209,12 +208,13 @@ TEST_CASE("golden tiny-dpt: every frame, output and intermediate") { run_golden(
 TEST_CASE("golden: every other model in tests/data/golden") {
   int others = 0;
   for (const std::string& m : test::golden_models()) {
-    if (test::shipped_golden_model(m)) continue;
+    if (test::main_golden_model(m)) continue;
     CAPTURE(m);
     run_golden(m);
     others++;
   }
-  MESSAGE(others << " golden model(s) beside the shipped two");
+  MESSAGE(others << " golden model(s) beside tiny-linear and tiny-dpt");
+  CHECK(others >= 1);  // tiny-dpt-portrait is shipped: this case is never empty
 }
 
 TEST_CASE("golden: a folder is a golden model when it holds a model.pth") {
@@ -230,12 +230,13 @@ TEST_CASE("golden: a folder is a golden model when it holds a model.pth") {
   fs::remove_all(root);
 }
 
-TEST_CASE("golden: the shipped models are found, with their six frames") {
+TEST_CASE("golden: the shipped models are found, with their frames") {
   const std::vector<std::string> models = test::golden_models();
-  for (const char* m : {"tiny-linear", "tiny-dpt"}) {
+  for (auto [m, frames] : {std::pair<const char*, int>{"tiny-linear", 6}, {"tiny-dpt", 6}, {"tiny-dpt-portrait", 4}}) {
     CAPTURE(m);
     CHECK(std::count(models.begin(), models.end(), m) == 1);
-    CHECK(test::golden_frames(m) == 6);
+    CHECK(test::golden_frames(m) == frames);
+    CHECK(test::main_golden_model(m) == (frames == 6));
   }
 }
 

@@ -326,8 +326,8 @@ TEST_CASE("golden preprocessing cases: resize and tensor bit-exact to Pillow") {
 
 TEST_CASE("golden frames of every model: preprocess_image at the frame size equals inputs/") {
   for (const std::string& model : test::golden_models()) {
-    if (!test::shipped_golden_model(model) && !test::exists(kData + "/golden/" + model + "/frames"))
-      continue;  // frames/ is optional beside the shipped models
+    if (!test::main_golden_model(model) && !test::exists(kData + "/golden/" + model + "/frames"))
+      continue;  // frames/ is optional beside the main models
     for (int i = 0;; i++) {
       char num[8];
       std::snprintf(num, sizeof num, "%03d", i);

@@ -577,9 +577,6 @@ bool validate_config(const ModelConfig& c, std::string* err) {
       !pos("pose_mlp_hidden", c.pose_mlp_hidden, 16 * kMaxWidth) ||
       !pos("train_size", c.train_size, 1 << 16))
     return false;
-  if (c.mlp_ratio != 4)
-    return fail(err, "config: mlp_ratio " + std::to_string(c.mlp_ratio) +
-                         " is not supported (CUT3R's retriever and head blocks hard-code 4)");
   if (!(c.rope_base > 0) || !std::isfinite(c.rope_base) || !(c.rope_f0 > 0) ||
       !std::isfinite(c.rope_f0))
     return fail(err, "config: RoPE base and F0 must be positive");

@@ -214,7 +214,7 @@ TEST_CASE("golden: every other model in tests/data/golden") {
     others++;
   }
   MESSAGE(others << " golden model(s) beside tiny-linear and tiny-dpt");
-  CHECK(others >= 1);  // tiny-dpt-portrait is shipped: this case is never empty
+  CHECK(others >= 2);  // tiny-dpt-portrait and tiny-linear-p8 are shipped: never empty
 }
 
 TEST_CASE("golden: a folder is a golden model when it holds a model.pth") {
@@ -232,7 +232,7 @@ TEST_CASE("golden: a folder is a golden model when it holds a model.pth") {
 
 TEST_CASE("golden: the shipped models are found, with their frames") {
   const std::vector<std::string> models = test::golden_models();
-  for (auto [m, frames] : {std::pair<const char*, int>{"tiny-linear", 6}, {"tiny-dpt", 6}, {"tiny-dpt-portrait", 4}}) {
+  for (auto [m, frames] : {std::pair<const char*, int>{"tiny-linear", 6}, {"tiny-dpt", 6}, {"tiny-dpt-portrait", 4}, {"tiny-linear-p8", 4}}) {
     CAPTURE(m);
     CHECK(std::count(models.begin(), models.end(), m) == 1);
     CHECK(test::golden_frames(m) == frames);

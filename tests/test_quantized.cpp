@@ -115,7 +115,7 @@ GgmlType q8_matrix_type(const mut3r::GgufFile& f, const std::string& name) {
 
 }  // namespace
 
-// Every golden model (test::golden_models: the shipped three and any placed beside them).
+// Every golden model (test::golden_models: the shipped four and any placed beside them).
 TEST_CASE("quantized golden models: f16 within 5e-3 of the f32 outputs, every frame") {
   for (const std::string& m : test::golden_models()) {
     CAPTURE(m);

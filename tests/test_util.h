@@ -74,8 +74,8 @@ inline std::vector<std::string> subdirectories(const std::string& dir) {
 }
 
 // The golden models: every directory of `root` (tests/data/golden) with a model.pth, sorted.
-// The shipped ones (tiny-linear, tiny-dpt, tiny-dpt-portrait) and any other golden directory of
-// the same layout (tests/data/README.md) dropped there are converted (convert_golden.cmake) and
+// The shipped ones (tiny-linear, tiny-dpt, tiny-dpt-portrait, tiny-linear-p8) and any other
+// golden directory of the same layout (tests/data/README.md) dropped there are converted (convert_golden.cmake) and
 // checked by the golden tests, the quantization tests, the MUT3R variants and the
 // preprocessing cases.
 inline std::vector<std::string> golden_models(const std::string& root = data_dir() + "/golden") {
@@ -86,8 +86,8 @@ inline std::vector<std::string> golden_models(const std::string& root = data_dir
 }
 // The two main golden models, which also have every intermediate (inter/) and, tiny-dpt, the
 // MUT3R runs and the preprocessing cases that the tests name. Every other one
-// (tiny-dpt-portrait, shipped with its outputs and two MUT3R runs, and any dropped beside it)
-// goes through the generic cases.
+// (tiny-dpt-portrait, shipped with its outputs and two MUT3R runs, tiny-linear-p8 with its
+// outputs, and any dropped beside them) goes through the generic cases.
 inline bool main_golden_model(const std::string& model) {
   return model == "tiny-linear" || model == "tiny-dpt";
 }

@@ -35,7 +35,7 @@ struct ModelConfig {
   int mem_heads = 0;  // pose retriever heads
   int mem_depth = 0;  // read blocks = write blocks
 
-  int mlp_ratio = 4;
+  int mlp_ratio = 4;  // encoder and decoder blocks (the retriever and head blocks keep 4)
   float rope_base = 100.0f;
   float rope_f0 = 1.0f;
   float ln_eps = 1e-6f;

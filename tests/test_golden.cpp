@@ -232,7 +232,11 @@ TEST_CASE("golden: a folder is a golden model when it holds a model.pth") {
 
 TEST_CASE("golden: the shipped models are found, with their frames") {
   const std::vector<std::string> models = test::golden_models();
-  for (auto [m, frames] : {std::pair<const char*, int>{"tiny-linear", 6}, {"tiny-dpt", 6}, {"tiny-dpt-portrait", 4}, {"tiny-linear-p8", 4}}) {
+  const std::pair<const char*, int> shipped[] = {
+      {"tiny-linear", 6}, {"tiny-dpt", 6}, {"tiny-dpt-portrait", 4}, {"tiny-linear-p8", 4}};
+  for (const auto& s : shipped) {
+    const std::string m = s.first;
+    const int frames = s.second;
     CAPTURE(m);
     CHECK(std::count(models.begin(), models.end(), m) == 1);
     CHECK(test::golden_frames(m) == frames);

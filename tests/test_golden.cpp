@@ -53,11 +53,13 @@ void check_qk(const std::string& what, const std::vector<float>& ours, const mut
   const std::vector<float> ref = heads_to_tokens(g);
   REQUIRE(ours.size() == ref.size());
   if (fp16_exactness) {
-    // The encoder rounds q, k to fp16 around RoPE: nearly every element must be identical.
+    // The encoder rounds q, k to fp16 around RoPE: nearly every element must be identical
+    // (without that rounding nearly every one differs, by up to half an fp16 step). A few
+    // roundings flip (0-20 per tensor in the shipped models): at most 1%, or 4 in a small one.
     size_t close = 0;
     for (size_t i = 0; i < ref.size(); i++)
       if (std::fabs(ours[i] - ref[i]) <= 1e-5 * std::fabs(ref[i])) close++;
-    CHECK_MESSAGE(double(close) >= 0.99 * double(ref.size()),
+    CHECK_MESSAGE(ref.size() - close <= std::max<size_t>(ref.size() / 100, 4),
                   what << ": only " << close << " of " << ref.size() << " within 1e-5 relative");
     // The rest may differ by a flipped fp16 rounding (of this value or of its RoPE partner):
     // a few half-precision steps, far below 1e-3 of the tensor's range.
@@ -91,7 +93,7 @@ void run_golden(const std::string& model_name) {
   const int Cd = cfg.dec_dim, Ce = cfg.enc_dim, n1 = N + 1;
   const size_t HW = size_t(opt.width) * opt.height;
   const bool dpt = cfg.head_type == mut3r::HeadType::dpt;
-  // The intermediates: in both main models; another golden model may have its outputs only.
+  // The intermediates: in every shipped model; another golden model may have its outputs only.
   const bool inter = test::exists(dir + "/inter");
   CHECK((inter || !test::main_golden_model(model_name)));
   if (!inter) MESSAGE(model_name << ": no inter/, outputs only");
@@ -241,6 +243,7 @@ TEST_CASE("golden: the shipped models are found, with their frames") {
     CHECK(std::count(models.begin(), models.end(), m) == 1);
     CHECK(test::golden_frames(m) == frames);
     CHECK(test::main_golden_model(m) == (frames == 6));
+    CHECK(test::exists(test::golden(m) + "/inter"));
   }
 }
 

@@ -84,10 +84,10 @@ inline std::vector<std::string> golden_models(const std::string& root = data_dir
     if (std::filesystem::is_regular_file(root + "/" + d + "/model.pth")) names.push_back(d);
   return names;
 }
-// The two main golden models, which also have every intermediate (inter/) and, tiny-dpt, the
-// MUT3R runs and the preprocessing cases that the tests name. Every other one
-// (tiny-dpt-portrait, shipped with its outputs and two MUT3R runs, tiny-linear-p8 with its
-// outputs, and any dropped beside them) goes through the generic cases.
+// The two main golden models, which the tests also name (and whose intermediates are
+// required; tiny-dpt has the MUT3R runs and the preprocessing cases those tests name). Every
+// other one (tiny-dpt-portrait and tiny-linear-p8, shipped with outputs, intermediates and,
+// the first, two MUT3R runs, and any dropped beside them) goes through the generic cases.
 inline bool main_golden_model(const std::string& model) {
   return model == "tiny-linear" || model == "tiny-dpt";
 }

@@ -145,17 +145,18 @@ TEST_CASE("quantized golden models: q8_0 mean relative error within limits, ever
       // Quantization does change the outputs (the int8 path ran, not a silent f32 fallback).
       CHECK(e.pts_self.mean_rel() > 1e-4);
     }
-    // bf16 attention on the f32 weights: its own error, a small part of the int8 path's (under
-    // a tenth on tiny-linear and tiny-dpt, 0.12 for points and 0.16 for confidences on
-    // tiny-dpt-portrait: a ratio that depends on the model, so the bound is loose; a broken
-    // bf16 product is as large as the int8 error or larger), and it is there: the f32
-    // products are closer.
+    // bf16 attention on the f32 weights: its own error takes at most a tenth of the q8_0
+    // budget above (measured on the shipped models: points 5e-4 - 2.8e-3, confidences
+    // 9e-5 - 4.4e-4; a broken bf16 product is O(0.1)). Not a ratio to the int8 error: that
+    // depends on how many of a model's matrices make whole blocks (on a model with few, bf16
+    // attention is the larger part). And it is there: the f32 products are closer.
     const RunErrors eb = run_against_golden(m, model_path(m, ""), P::bf16);
     const RunErrors ef = run_against_golden(m, model_path(m, ""), P::f32);
-    const RunErrors eq = run_against_golden(m, model_path(m, "q8_0"), P::f32);
     print(std::string(m) + " f32 bf16 att", eb);
-    CHECK(eb.pts_self.mean_rel() < 0.5 * eq.pts_self.mean_rel());
-    CHECK(eb.conf_self.mean_rel() < 0.5 * eq.conf_self.mean_rel());
+    CHECK(eb.pts_self.mean_rel() <= 0.1 * 2e-1);
+    CHECK(eb.pts_other.mean_rel() <= 0.1 * 2e-1);
+    CHECK(eb.conf_self.mean_rel() <= 0.1 * 5e-2);
+    CHECK(eb.conf_other.mean_rel() <= 0.1 * 5e-2);
     CHECK(ef.pts_self.mean_rel() < eb.pts_self.mean_rel());
   }
 }
@@ -208,12 +209,18 @@ TEST_CASE("storage policy of the converted files") {
         CHECK(type_of(f16, s.name) == GgmlType::f32);
         q8_convs += t->type == GgmlType::q8_0;
       }
-      CHECK(q8_convs > (test::main_golden_model(m) ? 10 : 0));
+      // Not vacuous on the main models; another model's widths may give no whole blocks.
+      if (test::main_golden_model(m)) CHECK(q8_convs > 10);
     } else {
       CHECK(type_of(q8, "head.proj.fc1.weight") == q8_matrix_type(q8, "head.proj.fc1.weight"));
       CHECK(type_of(q8, "head.proj.fc2.weight") == GgmlType::f16);
     }
-    CHECK(q8.size_bytes() < f16.size_bytes());
+    // Smaller where any tensor made whole blocks (every main model's matrices do; a model whose
+    // every reduction width is off the block size is its f16 file again).
+    const bool any_q8 = std::any_of(q8.tensors().begin(), q8.tensors().end(),
+                                    [](const mut3r::GgufTensor& t) { return t.type == GgmlType::q8_0; });
+    if (test::main_golden_model(m)) CHECK(any_q8);
+    if (any_q8) CHECK(q8.size_bytes() < f16.size_bytes());
     CHECK(f16.size_bytes() < f32.size_bytes());
   }
 }

@@ -75,9 +75,9 @@ inline std::vector<std::string> subdirectories(const std::string& dir) {
 
 // The golden models: every directory of `root` (tests/data/golden) with a model.pth, sorted.
 // The shipped ones (tiny-linear, tiny-dpt, tiny-dpt-portrait, tiny-linear-p8) and any other
-// golden directory of the same layout (tests/data/README.md) dropped there are converted (convert_golden.cmake) and
-// checked by the golden tests, the quantization tests, the MUT3R variants and the
-// preprocessing cases.
+// golden directory of the same layout (tests/data/README.md) dropped there are converted
+// (convert_golden.cmake) and checked by the golden tests, the quantization tests, the MUT3R
+// variants and the preprocessing cases.
 inline std::vector<std::string> golden_models(const std::string& root = data_dir() + "/golden") {
   std::vector<std::string> names;
   for (const std::string& d : subdirectories(root))

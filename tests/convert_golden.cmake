@@ -12,7 +12,9 @@ foreach(m ${entries})
     list(APPEND models ${m})
   endif()
 endforeach()
-foreach(m tiny-linear tiny-dpt tiny-dpt-portrait tiny-linear-p8)
+# The models the tests name must be there (the full shipped list: test_golden's "shipped models
+# are found" case).
+foreach(m tiny-linear tiny-dpt)
   if(NOT m IN_LIST models)
     message(FATAL_ERROR "golden model ${m} missing: ${DATA}/golden/${m}/model.pth")
   endif()

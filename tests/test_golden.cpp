@@ -234,15 +234,21 @@ TEST_CASE("golden: a folder is a golden model when it holds a model.pth") {
 
 TEST_CASE("golden: the shipped models are found, with their frames") {
   const std::vector<std::string> models = test::golden_models();
-  const std::pair<const char*, int> shipped[] = {
-      {"tiny-linear", 6}, {"tiny-dpt", 6}, {"tiny-dpt-portrait", 4}, {"tiny-linear-p8", 4}};
-  for (const auto& s : shipped) {
-    const std::string m = s.first;
-    const int frames = s.second;
+  struct Shipped {
+    const char* name;
+    int frames;
+    bool main;  // named by the tests (test::main_golden_model)
+  };
+  const Shipped shipped[] = {{"tiny-linear", 6, true},
+                             {"tiny-dpt", 6, true},
+                             {"tiny-dpt-portrait", 4, false},
+                             {"tiny-linear-p8", 4, false}};
+  for (const Shipped& s : shipped) {
+    const std::string m = s.name;
     CAPTURE(m);
     CHECK(std::count(models.begin(), models.end(), m) == 1);
-    CHECK(test::golden_frames(m) == frames);
-    CHECK(test::main_golden_model(m) == (frames == 6));
+    CHECK(test::golden_frames(m) == s.frames);
+    CHECK(test::main_golden_model(m) == s.main);
     CHECK(test::exists(test::golden(m) + "/inter"));
   }
 }

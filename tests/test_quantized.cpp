@@ -84,6 +84,10 @@ void print(const std::string& what, const RunErrors& e) {
               e.pose.max_abs);
 }
 
+// The q8_0 limits against the original f32 outputs: mean relative error (sum|d| / sum|ref|)
+// of points and confidences, absolute pose / c2w.
+constexpr double kQ8Points = 2e-1, kQ8Conf = 5e-2, kQ8Pose = 6e-2;
+
 void check_f16_limits(const RunErrors& e) {
   constexpr double kMap = 5e-3, kPose = 5e-3;
   CHECK(e.pts_self.max_rel() <= kMap);
@@ -137,11 +141,11 @@ TEST_CASE("quantized golden models: q8_0 mean relative error within limits, ever
       CAPTURE(int(att));
       const RunErrors e = run_against_golden(m, model_path(m, "q8_0"), att);
       print(std::string(m) + (att == P::f32 ? " q8_0 f32 att" : att == P::bf16 ? " q8_0 bf16 att" : " q8_0"), e);
-      CHECK(e.pts_self.mean_rel() <= 2e-1);
-      CHECK(e.pts_other.mean_rel() <= 2e-1);
-      CHECK(e.conf_self.mean_rel() <= 5e-2);
-      CHECK(e.conf_other.mean_rel() <= 5e-2);
-      CHECK(e.pose.max_abs <= 6e-2);
+      CHECK(e.pts_self.mean_rel() <= kQ8Points);
+      CHECK(e.pts_other.mean_rel() <= kQ8Points);
+      CHECK(e.conf_self.mean_rel() <= kQ8Conf);
+      CHECK(e.conf_other.mean_rel() <= kQ8Conf);
+      CHECK(e.pose.max_abs <= kQ8Pose);
       // Quantization does change the outputs (the int8 path ran, not a silent f32 fallback).
       CHECK(e.pts_self.mean_rel() > 1e-4);
     }
@@ -153,10 +157,10 @@ TEST_CASE("quantized golden models: q8_0 mean relative error within limits, ever
     const RunErrors eb = run_against_golden(m, model_path(m, ""), P::bf16);
     const RunErrors ef = run_against_golden(m, model_path(m, ""), P::f32);
     print(std::string(m) + " f32 bf16 att", eb);
-    CHECK(eb.pts_self.mean_rel() <= 0.1 * 2e-1);
-    CHECK(eb.pts_other.mean_rel() <= 0.1 * 2e-1);
-    CHECK(eb.conf_self.mean_rel() <= 0.1 * 5e-2);
-    CHECK(eb.conf_other.mean_rel() <= 0.1 * 5e-2);
+    CHECK(eb.pts_self.mean_rel() <= 0.1 * kQ8Points);
+    CHECK(eb.pts_other.mean_rel() <= 0.1 * kQ8Points);
+    CHECK(eb.conf_self.mean_rel() <= 0.1 * kQ8Conf);
+    CHECK(eb.conf_other.mean_rel() <= 0.1 * kQ8Conf);
     CHECK(ef.pts_self.mean_rel() < eb.pts_self.mean_rel());
   }
 }
@@ -436,8 +440,8 @@ TEST_CASE("engine on any mix: a Q8_0 convolution must be tap-major") {
     const RunErrors e32 = run_against_golden("tiny-dpt", model_path("tiny-dpt", ""));
     CHECK(e.pts_self.mean_rel() > 10 * e32.pts_self.mean_rel());
     // ... and stays within the q8_0 limits.
-    CHECK(e.pts_self.mean_rel() <= 2e-1);
-    CHECK(e.conf_self.mean_rel() <= 5e-2);
+    CHECK(e.pts_self.mean_rel() <= kQ8Points);
+    CHECK(e.conf_self.mean_rel() <= kQ8Conf);
     std::remove(path.c_str());
   }
 }

@@ -176,11 +176,13 @@ struct Q8Gemm {
         for (int i = 0; i < NA; i++) acc[i] = P::zero();
         typename P::VB b = P::loadb(init);
         const auto a = P::prep(P::bcast(ab));
-        for (int64_t it = 0; it < iters; it += 64) {
-          for (int u = 0; u < 64; u++)
+        // Steps of 8 unrolled: as a loop, GCC 12 moves the vpdpbusd accumulators between
+        // registers on every step (60% of the rate), while the f32 loop's FMAs are unaffected.
+        for (int64_t it = 0; it < iters; it += 8) {
+#pragma GCC unroll 8
+          for (int u = 0; u < 8; u++)
             for (int i = 0; i < NA; i++) acc[i] = P::dot(acc[i], a, b);
           peak_keep(b);
-          peak_keep(acc);
         }
         alignas(64) float out[64];
         VF f = P::zerof();

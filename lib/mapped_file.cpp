@@ -30,9 +30,21 @@ Status MappedFile::open(const std::string& path, const char* what, std::string* 
   }
   const size_t size = size_t(st.st_size);
   if (!read) {
-    void* m = mmap(nullptr, size, PROT_READ, MAP_PRIVATE, fd, 0);
+    // Every weight is read every frame: the pages come in now (the file read where it is not
+    // cached), not as faults spread over the first frame. MAP_POPULATE where the kernel has
+    // it; a read of each page covers systems and emulators that ignore it (and finds the
+    // pages already there after it).
+    int flags = MAP_PRIVATE;
+#ifdef MAP_POPULATE
+    flags |= MAP_POPULATE;
+#endif
+    void* m = mmap(nullptr, size, PROT_READ, flags, fd, 0);
     ::close(fd);
     if (m == MAP_FAILED) return fail(Status::io_error, "cannot map '" + path + "': " + std::strerror(errno));
+    const long page = sysconf(_SC_PAGESIZE);
+    const size_t step = page > 0 ? size_t(page) : 4096;
+    const volatile uint8_t* bytes = static_cast<const uint8_t*>(m);
+    for (size_t off = 0; off < size; off += step) (void)bytes[off];
     data_ = static_cast<const uint8_t*>(m);
     size_ = size;
     return Status::ok;

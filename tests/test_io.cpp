@@ -1020,6 +1020,42 @@ TEST_CASE("C API header compiles as C") {
 }
 
 // Needs the converted golden model (the convert_golden_models fixture).
+namespace {
+// The process's resident set (VmRSS), in bytes.
+size_t resident_bytes() {
+  std::FILE* f = std::fopen("/proc/self/status", "r");
+  REQUIRE_MESSAGE(f, "/proc/self/status");
+  char line[256];
+  size_t kb = 0;
+  while (std::fgets(line, sizeof line, f))
+    if (std::sscanf(line, "VmRSS: %zu kB", &kb) == 1) break;
+  std::fclose(f);
+  REQUIRE(kb > 0);
+  return kb * 1024;
+}
+}  // namespace
+
+TEST_CASE("C API: a mapped model's pages are in memory once it is loaded, not faulted in by the first frame") {
+  // Every weight is read every frame: the mapping is populated at load (reading the file if it
+  // is not cached), so that the first frame runs as the others do.
+  const std::string path = golden_gguf("tiny-dpt");
+  REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
+  std::FILE* f = std::fopen(path.c_str(), "rb");
+  REQUIRE(f);
+  std::fseek(f, 0, SEEK_END);
+  const size_t file_bytes = size_t(std::ftell(f));
+  std::fclose(f);
+  const size_t before = resident_bytes();
+  mut3r_model* model = nullptr;
+  REQUIRE_MESSAGE(mut3r_model_load(path.c_str(), &model) == MUT3R_OK, mut3r_last_error());
+  const size_t after = resident_bytes();
+  mut3r_model_free(model);
+  CAPTURE(file_bytes);
+  CAPTURE(before);
+  CAPTURE(after);
+  CHECK(after >= before + file_bytes * 9 / 10);
+}
+
 TEST_CASE("C API: weights read into memory give the mapped file's outputs, bit for bit") {
   const std::string path = golden_gguf("tiny-dpt-q8_0");
   REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");

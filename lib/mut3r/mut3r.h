@@ -25,7 +25,8 @@ class GgufFile;
 struct ModelWeights;
 
 // How Model::load brings the weights into memory. map (default): the file mapped read-only,
-// no copy, pages shared with the page cache. read: the file read into the process's own
+// no copy, pages shared with the page cache, all of them mapped in at load (so that the first
+// frame does not fault them in). read: the file read into the process's own
 // memory (2 MiB pages where the kernel gives them, read-only afterwards): a copy at load, the
 // same resident size, fewer TLB misses; it helps where the weights that are read once a frame
 // stall on 4 KiB page misses (measured on a virtual machine: docs/benchmarks.md).

@@ -151,7 +151,8 @@ const char* mut3r_status_string(int status);
    Valid until the next mut3r_* call on this thread. Never NULL. */
 const char* mut3r_last_error(void);
 
-/* Loads a GGUF file (mapped read-only). On failure *out is set to NULL. */
+/* Loads a GGUF file (mapped read-only, every page brought in at load). On failure *out is set
+   to NULL. */
 int mut3r_model_load(const char* path, mut3r_model** out);
 /* The same with a choice of how the weights come into memory: MUT3R_WEIGHTS_MAP (as
    mut3r_model_load) or MUT3R_WEIGHTS_READ (read into the process's own memory, 2 MiB pages

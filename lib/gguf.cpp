@@ -346,7 +346,8 @@ Status GgufFile::open(const std::string& path, std::string* err, bool read) {
   kv_.clear();
   tensors_.clear();
   index_.clear();
-  const Status ms = map_.open(path, "GGUF file", err, read);
+  const Status ms = map_.open(path, "GGUF file", err,
+                              read ? MappedFile::Access::read : MappedFile::Access::map_all);
   if (ms != Status::ok) return ms;
   base_ = map_.data();
   size_ = map_.size();

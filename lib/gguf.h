@@ -57,7 +57,8 @@ class GgufFile {
   GgufFile(const GgufFile&) = delete;
   GgufFile& operator=(const GgufFile&) = delete;
 
-  // Maps the file read-only (or, with `read`, reads it into memory: MappedFile). Any
+  // Maps the file read-only, every page brought in (or, with `read`, reads it into memory:
+  // MappedFile::Access). Any
   // malformed or truncated content is a format_error naming what is wrong; nothing is read
   // out of bounds.
   Status open(const std::string& path, std::string* err, bool read = false);

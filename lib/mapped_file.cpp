@@ -11,7 +11,7 @@
 
 namespace mut3r {
 
-Status MappedFile::open(const std::string& path, const char* what, std::string* err, bool read) {
+Status MappedFile::open(const std::string& path, const char* what, std::string* err, Access how) {
   close();
   auto fail = [&](Status s, const std::string& m) {
     if (err) *err = m;
@@ -29,22 +29,23 @@ Status MappedFile::open(const std::string& path, const char* what, std::string* 
     return fail(Status::format_error, "'" + path + "' is empty: not a " + what);
   }
   const size_t size = size_t(st.st_size);
-  if (!read) {
-    // Every weight is read every frame: the pages come in now (the file read where it is not
-    // cached), not as faults spread over the first frame. MAP_POPULATE where the kernel has
-    // it; a read of each page covers systems and emulators that ignore it (and finds the
-    // pages already there after it).
+  if (how != Access::read) {
+    // map_all: the pages come in now (the file read where it is not cached). MAP_POPULATE
+    // where the kernel has it; a read of each page covers systems and emulators that ignore
+    // it (and finds the pages already there after it).
     int flags = MAP_PRIVATE;
 #ifdef MAP_POPULATE
-    flags |= MAP_POPULATE;
+    if (how == Access::map_all) flags |= MAP_POPULATE;
 #endif
     void* m = mmap(nullptr, size, PROT_READ, flags, fd, 0);
     ::close(fd);
     if (m == MAP_FAILED) return fail(Status::io_error, "cannot map '" + path + "': " + std::strerror(errno));
-    const long page = sysconf(_SC_PAGESIZE);
-    const size_t step = page > 0 ? size_t(page) : 4096;
-    const volatile uint8_t* bytes = static_cast<const uint8_t*>(m);
-    for (size_t off = 0; off < size; off += step) (void)bytes[off];
+    if (how == Access::map_all) {
+      const long page = sysconf(_SC_PAGESIZE);
+      const size_t step = page > 0 ? size_t(page) : 4096;
+      const volatile uint8_t* bytes = static_cast<const uint8_t*>(m);
+      for (size_t off = 0; off < size; off += step) (void)bytes[off];
+    }
     data_ = static_cast<const uint8_t*>(m);
     size_ = size;
     return Status::ok;

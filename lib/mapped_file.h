@@ -17,11 +17,15 @@ class MappedFile {
   MappedFile(const MappedFile&) = delete;
   MappedFile& operator=(const MappedFile&) = delete;
 
-  // `what` names the expected content in messages ("GGUF file", "checkpoint"). With `read`,
-  // the file is read into anonymous memory (2 MiB pages where the kernel gives them, then
-  // made read-only) instead of being mapped: its pages are then the process's own, which
-  // costs a read at load but spares the TLB misses and page-table work of 4 KiB file pages.
-  Status open(const std::string& path, const char* what, std::string* err, bool read = false);
+  // How the bytes come in: map, mapped and faulted in page by page as they are read (the
+  // checkpoint reader, which skips what it does not convert); map_all, mapped with every page
+  // brought in before open() returns (a model's weights, all read every frame: the first frame
+  // then does not fault them in); read, read into anonymous memory (2 MiB pages where the
+  // kernel gives them, then made read-only): the process's own pages, which costs a read at
+  // load but spares the TLB misses and page-table work of 4 KiB file pages.
+  enum class Access { map, map_all, read };
+  // `what` names the expected content in messages ("GGUF file", "checkpoint").
+  Status open(const std::string& path, const char* what, std::string* err, Access how = Access::map);
   void close();
   const uint8_t* data() const { return data_; }
   size_t size() const { return size_; }

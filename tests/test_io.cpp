@@ -1019,7 +1019,6 @@ TEST_CASE("C API header compiles as C") {
   }
 }
 
-// Needs the converted golden model (the convert_golden_models fixture).
 namespace {
 // The process's resident set (VmRSS), in bytes.
 size_t resident_bytes() {
@@ -1035,16 +1034,15 @@ size_t resident_bytes() {
 }
 }  // namespace
 
+// Needs the converted golden model (the convert_golden_models fixture), as the next one.
 TEST_CASE("C API: a mapped model's pages are in memory once it is loaded, not faulted in by the first frame") {
   // Every weight is read every frame: the mapping is populated at load (reading the file if it
   // is not cached), so that the first frame runs as the others do.
   const std::string path = golden_gguf("tiny-dpt");
   REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
-  std::FILE* f = std::fopen(path.c_str(), "rb");
-  REQUIRE(f);
-  std::fseek(f, 0, SEEK_END);
-  const size_t file_bytes = size_t(std::ftell(f));
-  std::fclose(f);
+  struct stat st;
+  REQUIRE(stat(path.c_str(), &st) == 0);
+  const size_t file_bytes = size_t(st.st_size);
   const size_t before = resident_bytes();
   mut3r_model* model = nullptr;
   REQUIRE_MESSAGE(mut3r_model_load(path.c_str(), &model) == MUT3R_OK, mut3r_last_error());

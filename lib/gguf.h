@@ -58,9 +58,8 @@ class GgufFile {
   GgufFile& operator=(const GgufFile&) = delete;
 
   // Maps the file read-only, every page brought in (or, with `read`, reads it into memory:
-  // MappedFile::Access). Any
-  // malformed or truncated content is a format_error naming what is wrong; nothing is read
-  // out of bounds.
+  // MappedFile::Access). Any malformed or truncated content is a format_error naming what is
+  // wrong; nothing is read out of bounds.
   Status open(const std::string& path, std::string* err, bool read = false);
   // Parses a caller-owned blob in place (it must outlive this object). No copy.
   Status open_memory(const void* data, size_t size, std::string* err);

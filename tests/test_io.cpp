@@ -1040,9 +1040,7 @@ TEST_CASE("C API: a mapped model's pages are in memory once it is loaded, not fa
   // is not cached), so that the first frame runs as the others do.
   const std::string path = golden_gguf("tiny-dpt");
   REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
-  struct stat st;
-  REQUIRE(stat(path.c_str(), &st) == 0);
-  const size_t file_bytes = size_t(st.st_size);
+  const size_t file_bytes = size_t(std::filesystem::file_size(path));
   const size_t before = resident_bytes();
   mut3r_model* model = nullptr;
   REQUIRE_MESSAGE(mut3r_model_load(path.c_str(), &model) == MUT3R_OK, mut3r_last_error());

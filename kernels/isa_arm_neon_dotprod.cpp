@@ -24,12 +24,7 @@ const IsaTable* isa_table_neon_dotprod() {
   if (!(f.neon && f.asimddp)) return nullptr;
   static const IsaTable t = [] {
     IsaTable r = Body<TraitsNeon>::table("neon-dotprod", "neon-sdot");
-    using G = Q8Gemm<Q8NeonDot, Body<TraitsNeon>>;
-    r.peak_int8_gops = &G::peak;
-    r.q8_quantize_planes = &G::quantize_planes;
-    r.q8_act_from_blocks = &G::act_from_blocks;
-    r.q8_gemm = &G::gemm;
-    r.layernorm_q8 = &G::layernorm_quantize;
+    Q8Gemm<Q8NeonDot, Body<TraitsNeon>>::install(r);
     r.attention_bf16 = attention_neon_bf16();
     r.attention_bf16_path = r.attention_bf16 ? "neon-bf16" : nullptr;
     return r;

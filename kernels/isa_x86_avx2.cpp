@@ -11,14 +11,7 @@ namespace kernels {
 // CPU has it.
 void q8_linear_avxvnni(const float* x, int64_t M, int64_t ldx, const Matrix& W, const float* bias,
                        float* y, int64_t ldy, Epilogue ep, void* scratch);
-double q8_peak_avxvnni(int threads);
-void q8_quantize_planes_avxvnni(const float* x, int64_t plane, int64_t n_pix, int nbc, bool relu,
-                                BlockQ8_0* out);
-void q8_act_from_blocks_avxvnni(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a);
-void q8_gemm_avxvnni(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
-                     int64_t ldc);
-void q8_layernorm_avxvnni(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
-                          const float* b, float eps, const float* ms, const float* mh, const Q8Act& a);
+void q8_install_avxvnni(IsaTable& t);  // Q8Gemm::install of that path
 
 namespace {
 
@@ -64,12 +57,10 @@ const IsaTable* isa_table_avx2() {
   if (!(f.avx2 && f.fma && f.f16c)) return nullptr;
   static const IsaTable t = [&f] {
     IsaTable r = BodyAvx2::table("avx2", f.avxvnni ? "avx-vnni" : "avx2-maddubs");
-    using G = Q8Gemm<Q8Avx2Madd, BodyAvx2>;
-    r.peak_int8_gops = f.avxvnni ? &q8_peak_avxvnni : &G::peak;
-    r.q8_quantize_planes = f.avxvnni ? &q8_quantize_planes_avxvnni : &G::quantize_planes;
-    r.q8_act_from_blocks = f.avxvnni ? &q8_act_from_blocks_avxvnni : &G::act_from_blocks;
-    r.q8_gemm = f.avxvnni ? &q8_gemm_avxvnni : &G::gemm;
-    r.layernorm_q8 = f.avxvnni ? &q8_layernorm_avxvnni : &G::layernorm_quantize;
+    if (f.avxvnni)
+      q8_install_avxvnni(r);
+    else
+      Q8Gemm<Q8Avx2Madd, BodyAvx2>::install(r);
     return r;
   }();
   return &t;

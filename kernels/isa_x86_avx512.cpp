@@ -27,12 +27,7 @@ const IsaTable* isa_table_avx512() {
     return nullptr;
   static const IsaTable t = [] {
     IsaTable r = BodyAvx512::table("avx512", "avx512-vnni");
-    using G = Q8Gemm<Q8Avx512Vnni, BodyAvx512>;
-    r.peak_int8_gops = &G::peak;
-    r.q8_quantize_planes = &G::quantize_planes;
-    r.q8_act_from_blocks = &G::act_from_blocks;
-    r.q8_gemm = &G::gemm;
-    r.layernorm_q8 = &G::layernorm_quantize;
+    Q8Gemm<Q8Avx512Vnni, BodyAvx512>::install(r);
     r.attention_bf16 = attention_avx512bf16();
     r.attention_bf16_path = r.attention_bf16 ? "avx512-bf16" : nullptr;
     return r;

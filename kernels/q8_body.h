@@ -160,6 +160,16 @@ struct Q8Gemm {
     ukernel<R, V>(nb, aq, ldq, ad, ldd, bq, bd, bs, c, ldc, load, ep, m0, n0);
   }
 
+  // The variant's int8 entries of its IsaTable (its linear() goes through the traits'
+  // q8_linear).
+  static void install(IsaTable& t) {
+    t.peak_int8_gops = &peak;
+    t.q8_quantize_planes = &quantize_planes;
+    t.q8_act_from_blocks = &act_from_blocks;
+    t.q8_gemm = &gemm;
+    t.layernorm_q8 = &layernorm_quantize;
+  }
+
   // Register-resident loop of the policy's dot-product instruction: GOP/s (2 per int8 MAC).
   static double peak(int threads) {
     constexpr int NA = 12;

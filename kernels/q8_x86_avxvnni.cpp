@@ -32,28 +32,7 @@ void q8_linear_avxvnni(const float* x, int64_t M, int64_t ldx, const Matrix& W, 
   Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::linear(x, M, ldx, W, bias, y, ldy, ep, scratch);
 }
 
-void q8_quantize_planes_avxvnni(const float* x, int64_t plane, int64_t n_pix, int nbc, bool relu,
-                                BlockQ8_0* out) {
-  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::quantize_planes(x, plane, n_pix, nbc, relu, out);
-}
-
-void q8_act_from_blocks_avxvnni(const BlockQ8_0* w, int64_t M, int64_t nbk, const Q8Act& a) {
-  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::act_from_blocks(w, M, nbk, a);
-}
-
-void q8_gemm_avxvnni(const Q8Act& a, int64_t M, const Q8Rows& w, const Epi& e, bool load_c, float* c,
-                     int64_t ldc) {
-  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::gemm(a, M, w, e, load_c, c, ldc);
-}
-
-void q8_layernorm_avxvnni(const float* x, int64_t rows, int64_t ldx, int64_t C, const float* w,
-                          const float* b, float eps, const float* ms, const float* mh, const Q8Act& a) {
-  Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::layernorm_quantize(x, rows, ldx, C, w, b, eps, ms, mh, a);
-}
-
-double q8_peak_avxvnni(int threads) {
-  return Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::peak(threads);
-}
+void q8_install_avxvnni(IsaTable& t) { Q8Gemm<Q8AvxVnni, Body<TraitsAvxVnni>>::install(t); }
 
 }  // namespace kernels
 }  // namespace mut3r

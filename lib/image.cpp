@@ -77,6 +77,18 @@ Status fail(std::string* err, Status s, const std::string& msg) {
   return s;
 }
 
+// An RGB8 image with a positive size and 3 bytes a pixel.
+bool image_well_formed(const ImageU8& img) {
+  return img.width > 0 && img.height > 0 &&
+         img.rgb.size() == size_t(img.width) * size_t(img.height) * 3;
+}
+Status check_image(const ImageU8& img, std::string* err) {
+  if (image_well_formed(img)) return Status::ok;
+  return fail(err, Status::invalid_argument,
+              "preprocess: malformed image (" + std::to_string(img.width) + "x" +
+                  std::to_string(img.height) + ", " + std::to_string(img.rgb.size()) + " bytes)");
+}
+
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC push_options
 #pragma GCC optimize("fp-contract=off")
@@ -872,12 +884,7 @@ Status Preprocessor::run(const uint8_t* rgb, int width, int height, float* out_c
 }
 
 Status Preprocessor::run(const ImageU8& img, float* out_chw, std::string* err) {
-  if (img.width <= 0 || img.height <= 0 ||
-      img.rgb.size() != size_t(img.width) * size_t(img.height) * 3)
-    return fail(err, Status::invalid_argument,
-                "preprocess: malformed image (" + std::to_string(img.width) + "x" +
-                    std::to_string(img.height) + ", " + std::to_string(img.rgb.size()) +
-                    " bytes)");
+  if (Status s = check_image(img, err); s != Status::ok) return s;
   return run(img.rgb.data(), img.width, img.height, out_chw, err);
 }
 
@@ -887,9 +894,8 @@ Status Preprocessor::run(const ImageU8& img, float* out_chw, std::string* err) {
 void resize_pillow(const ImageU8& in, int new_w, int new_h, ResampleFilter filter, ImageU8* out) {
   if (!out) return;
   ImageU8 result;
-  const bool valid = in.width > 0 && in.height > 0 && new_w > 0 && new_h > 0 &&
-                     in.rgb.size() == size_t(in.width) * size_t(in.height) * 3 &&
-                     new_w <= INT_MAX / 4 && new_h <= INT_MAX / 4;
+  const bool valid = image_well_formed(in) && new_w > 0 && new_h > 0 && new_w <= INT_MAX / 4 &&
+                     new_h <= INT_MAX / 4;
   if (valid) {
     if (new_w == in.width && new_h == in.height) {
       result = in;  // PIL returns a copy, no filtering
@@ -908,12 +914,7 @@ void resize_pillow(const ImageU8& in, int new_w, int new_h, ResampleFilter filte
 Status preprocess_image(const ImageU8& img, int long_side, float* out_chw, int out_w, int out_h,
                         std::string* err) {
   if (!out_chw) return fail(err, Status::invalid_argument, "preprocess: null output pointer");
-  if (img.width <= 0 || img.height <= 0 ||
-      img.rgb.size() != size_t(img.width) * size_t(img.height) * 3)
-    return fail(err, Status::invalid_argument,
-                "preprocess: malformed image (" + std::to_string(img.width) + "x" +
-                    std::to_string(img.height) + ", " + std::to_string(img.rgb.size()) +
-                    " bytes)");
+  if (Status s = check_image(img, err); s != Status::ok) return s;
   Preprocessor p;
   Status s = p.plan(img.width, img.height, long_side, err);
   if (s != Status::ok) return s;

@@ -573,7 +573,7 @@ TEST_CASE("preprocess_image and Preprocessor reject bad arguments") {
   broken.rgb.resize(10);
   err.clear();
   CHECK(preprocess_image(broken, 100, out.data(), 96, 48, &err) == Status::invalid_argument);
-  CHECK(!err.empty());
+  CHECK(err.find("malformed image (100x60, 10 bytes)") != std::string::npos);
   // Too elongated: 5000x10 at 512 resizes to 512x1, and the crop is empty.
   Preprocessor p;
   err.clear();
@@ -587,6 +587,9 @@ TEST_CASE("preprocess_image and Preprocessor reject bad arguments") {
   err.clear();
   CHECK(p.run(other, out.data(), &err) == Status::invalid_argument);
   CHECK(err.find("60x100") != std::string::npos);
+  err.clear();
+  CHECK(p.run(broken, out.data(), &err) == Status::invalid_argument);
+  CHECK(err.find("malformed image (100x60, 10 bytes)") != std::string::npos);
   CHECK(p.plan(0, 10, 512, &err) == Status::invalid_argument);
   CHECK(p.plan(20000, 10, 512, &err) == Status::invalid_argument);
 }

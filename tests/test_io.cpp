@@ -34,12 +34,8 @@ std::string out_dir() {
   return d;
 }
 
+using test::exists;
 using test::read_bytes;
-
-bool file_exists(const std::string& p) {
-  struct stat st;
-  return stat(p.c_str(), &st) == 0;
-}
 
 // Independent (bitwise, table-free) checksums to verify the encoder's.
 uint32_t ref_crc32(const uint8_t* p, size_t n) {
@@ -630,7 +626,7 @@ TEST_CASE("C API: damaged model bytes (seeded): refused with a message, or loade
   int refused = 0, ran = 0;
   for (const char* name : {"tiny-dpt", "tiny-linear"}) {
     const std::string path = golden_gguf(name);
-    REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
+    REQUIRE_MESSAGE(exists(path), path << " not found: run the convert_golden_models test first");
     std::ifstream f(path, std::ios::binary);
     const std::vector<unsigned char> good((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
     REQUIRE(good.size() > 65536);
@@ -692,7 +688,7 @@ TEST_CASE("C API: two streams of one model stepped at once from two threads, wit
   // concurrently; the kernels' thread count is the calling thread's (each stream sets its own
   // before a frame), and a stream's arena was planned for its count.
   const std::string path = golden_gguf("tiny-dpt");
-  REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
+  REQUIRE_MESSAGE(exists(path), path << " not found: run the convert_golden_models test first");
   mut3r_model* m = nullptr;
   REQUIRE(mut3r_model_load(path.c_str(), &m) == MUT3R_OK);
   const std::string g = std::string(MUT3R_TEST_DATA) + "/golden/tiny-dpt";
@@ -748,7 +744,7 @@ TEST_CASE("C API: two streams of one model stepped at once from two threads, wit
 
 TEST_CASE("C API: a golden model through the C interface") {
   const std::string path = golden_gguf("tiny-dpt");
-  REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
+  REQUIRE_MESSAGE(exists(path), path << " not found: run the convert_golden_models test first");
   mut3r_model* m = nullptr;
   int rc = mut3r_model_load(path.c_str(), &m);
   REQUIRE_MESSAGE(rc == MUT3R_OK, mut3r_last_error());
@@ -1039,7 +1035,7 @@ TEST_CASE("C API: a mapped model's pages are in memory once it is loaded, not fa
   // Every weight is read every frame: the mapping is populated at load (reading the file if it
   // is not cached), so that the first frame runs as the others do.
   const std::string path = golden_gguf("tiny-dpt");
-  REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
+  REQUIRE_MESSAGE(exists(path), path << " not found: run the convert_golden_models test first");
   const size_t file_bytes = size_t(std::filesystem::file_size(path));
   const size_t before = resident_bytes();
   mut3r_model* model = nullptr;
@@ -1054,7 +1050,7 @@ TEST_CASE("C API: a mapped model's pages are in memory once it is loaded, not fa
 
 TEST_CASE("C API: weights read into memory give the mapped file's outputs, bit for bit") {
   const std::string path = golden_gguf("tiny-dpt-q8_0");
-  REQUIRE_MESSAGE(file_exists(path), path << " not found: run the convert_golden_models test first");
+  REQUIRE_MESSAGE(exists(path), path << " not found: run the convert_golden_models test first");
   mut3r_model* m = reinterpret_cast<mut3r_model*>(0x1);
   CHECK(mut3r_model_load_with(path.c_str(), 7, &m) == MUT3R_INVALID_ARGUMENT);
   CHECK(m == nullptr);

@@ -44,16 +44,7 @@ namespace {
 const std::string kData = MUT3R_TEST_DATA;
 const std::string kOut = MUT3R_TEST_OUT;
 
-std::vector<uint8_t> read_bytes(const std::string& path) {
-  std::vector<uint8_t> d;
-  FILE* f = std::fopen(path.c_str(), "rb");
-  if (!f) return d;
-  uint8_t buf[4096];
-  size_t n;
-  while ((n = std::fread(buf, 1, sizeof buf, f)) > 0) d.insert(d.end(), buf, buf + n);
-  std::fclose(f);
-  return d;
-}
+using test::read_bytes;
 
 void write_bytes(const std::string& path, const std::vector<uint8_t>& d) {
   FILE* f = std::fopen(path.c_str(), "wb");
@@ -333,7 +324,7 @@ TEST_CASE("golden frames of every model: preprocess_image at the frame size equa
       std::snprintf(num, sizeof num, "%03d", i);
       const std::string base = kData + "/golden/" + model;
       const std::string png = base + "/frames/frame_" + num + ".png";
-      if (read_bytes(png).empty()) {
+      if (!test::exists(png)) {
         CHECK_MESSAGE(i >= 2, model << ": expected several frames");
         break;
       }
